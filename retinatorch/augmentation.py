@@ -24,7 +24,7 @@ from . import _checks
 from .datasets import zernike as zdata
 from .mosaic import ConeMosaicSampling, FixationalEyeMovements
 from .optics import WavefrontOptics, sample_thibos_zernike
-from .optics.wavefront_optics import convolve_psf
+from .optics.wavefront_optics import DEFAULTS as OPTICS_DEFAULTS, convolve_psf
 from .scene import Display, DisplayToSpectral
 from .spectral import luminance_cd_m2
 
@@ -71,37 +71,70 @@ class RandomEye(_Random):
 
     Args:
         wavelengths_nm, pixel_size_deg: as :class:`WavefrontOptics`.
-        pupil_diameter_mm: a Thibos measurement pupil (3.0, 4.5, 6.0 or 7.5 mm).
+        pupil_diameter_mm: a Thibos measurement pupil (3.0, 4.5, 6.0 or 7.5 mm), over which the virtual
+            eyes' coefficients are defined.
+        pupil_range_mm: ``(low, high)`` (``high <= pupil_diameter_mm``): each eye's calculation pupil is drawn
+            uniformly in it; the PSF is stopped down on one shared grid and the retinal irradiance scales
+            with the pupil area (π/(1 + 4N²), N = f/p). None: every eye at ``pupil_diameter_mm``.
         defocus_range_diopters: uniform extra defocus.
         astigmatism_range_um: uniform offsets of both astigmatism terms (OSA j = 3 and 5), µm.
         coefficient_clip_sd: virtual-eye coefficients are clipped to the mean ± this many s.d., which
             bounds the blur the sampling plan was sized for.
+        max_defocus_diopters: the largest |defocus| the sampling plan must hold (default: the range's); raise it
+            when a learnable defocus offset is added to the drawn ``defocus_diopters`` (see
+            ``examples/06_train_through_front_end.py``).
+        optics_kwargs: passed to the :class:`WavefrontOptics` that holds the sampling plan
+            (``psf_radius_factor`` trades support for speed, ``allow_negative_radiance``, ...).
         p, same_on_batch: as kornia. The identity eye is the Thibos mean (ISETBio's standard human at
-            3 mm) without extra defocus.
+            3 mm) without extra defocus, at the largest pupil (``pupil_range_mm[1]``, else
+            ``pupil_diameter_mm``).
 
-    Parameters: ``zernike_um (B, J)``, ``defocus_diopters (B,)``, ``batch_prob (B,)``.
+    Parameters: ``zernike_um (B, J)``, ``defocus_diopters (B,)``, ``pupil_diameter_mm (B,)``, ``batch_prob (B,)``.
     """
 
     def __init__(self, *, wavelengths_nm, pixel_size_deg: float, pupil_diameter_mm: float = 3.0,
-                 defocus_range_diopters=(-0.5, 0.5), astigmatism_range_um=(-0.05, 0.05),
-                 coefficient_clip_sd: float = 3.0, p: float = 1.0, same_on_batch: bool = False, **optics_kwargs):
+                 pupil_range_mm=None, defocus_range_diopters=(-0.5, 0.5), astigmatism_range_um=(-0.05, 0.05),
+                 coefficient_clip_sd: float = 3.0, max_defocus_diopters: float | None = None, p: float = 1.0,
+                 same_on_batch: bool = False, **optics_kwargs):
         super().__init__(p=p, same_on_batch=same_on_batch)
         pupil = float(pupil_diameter_mm)
         if pupil not in zdata.THIBOS_PUPILS_MM:
             raise ValueError(f"pupil_diameter_mm must be a Thibos measurement pupil {zdata.THIBOS_PUPILS_MM}, "
                              f"got {pupil_diameter_mm}")
+        if pupil_range_mm is None:
+            self.pupil_range = None
+            calc = pupil
+        else:
+            lo, hi = (float(v) for v in pupil_range_mm)
+            if not (math.isfinite(lo) and 0 < lo <= hi <= pupil):
+                raise ValueError(f"pupil_range_mm must be (low, high) with 0 < low <= high <= pupil_diameter_mm "
+                                 f"({pupil}), got {pupil_range_mm}")
+            self.pupil_range = (lo, hi)
+            calc = hi
         self.defocus_range = tuple(float(v) for v in defocus_range_diopters)
         self.astigmatism_range = tuple(float(v) for v in astigmatism_range_um)
         mean, sd = zdata.thibos_mean(pupil), zdata.thibos_covariance(pupil).diagonal().sqrt()
         self.register_buffer("mean_um", mean)
         self.register_buffer("clip_lo", mean - coefficient_clip_sd * sd)
         self.register_buffer("clip_hi", mean + coefficient_clip_sd * sd)
-        # the sampling plan is sized for the worst eye the ranges and the clip allow
+        # the sampling plan is sized for the worst eye the ranges and the clip allow: the largest pupil's
+        # geometric blur plus the smallest pupil's diffraction margin (the radius factor is in λ/p of the
+        # layer's own, largest, pupil)
         worst = mean + coefficient_clip_sd * sd
         worst[[3, 5]] += max(abs(v) for v in self.astigmatism_range)
+        max_defocus = max(abs(v) for v in self.defocus_range)
+        if max_defocus_diopters is not None:
+            if not math.isfinite(float(max_defocus_diopters)) or float(max_defocus_diopters) < max_defocus:
+                raise ValueError(f"max_defocus_diopters must be >= the defocus range's largest magnitude "
+                                 f"({max_defocus}), got {max_defocus_diopters}")
+            max_defocus = float(max_defocus_diopters)
+        factor = optics_kwargs.pop("psf_radius_factor", OPTICS_DEFAULTS.psf_radius_factor)
+        if self.pupil_range is not None:
+            factor = factor * self.pupil_range[1] / self.pupil_range[0]
         self.optics = WavefrontOptics(wavelengths_nm=wavelengths_nm, pixel_size_deg=pixel_size_deg, zernike_um=worst,
-                                      measured_pupil_diameter_mm=pupil, pupil_diameter_mm=pupil,
-                                      defocus_diopters=max(abs(v) for v in self.defocus_range), **optics_kwargs)
+                                      measured_pupil_diameter_mm=pupil, pupil_diameter_mm=calc,
+                                      defocus_diopters=max_defocus,
+                                      psf_radius_factor=factor, **optics_kwargs)
 
     def generate_parameters(self, batch_size: int, generator=None) -> dict:
         pupil = self.optics.measured_pupil_diameter_mm
@@ -115,17 +148,30 @@ class RandomEye(_Random):
         lo, hi = self.defocus_range
         d = self._draw(batch_size, generator,
                        lambda n: lo + (hi - lo) * torch.rand(n, generator=generator, dtype=torch.float64))
+        calc = self.optics.pupil_diameter_mm
+        if self.pupil_range is None:
+            pupils = torch.full((batch_size,), calc, dtype=torch.float64)
+        else:
+            lo, hi = self.pupil_range
+            pupils = self._draw(batch_size, generator,
+                                lambda n: lo + (hi - lo) * torch.rand(n, generator=generator, dtype=torch.float64))
         keep = self._batch_prob(batch_size, generator)
         z = torch.where(keep[:, None], z, self.mean_um[None])
         d = torch.where(keep, d, torch.zeros_like(d))
-        return {"zernike_um": z, "defocus_diopters": d, "batch_prob": keep}
+        pupils = torch.where(keep, pupils, torch.full_like(pupils, calc))
+        return {"zernike_um": z, "defocus_diopters": d, "pupil_diameter_mm": pupils, "batch_prob": keep}
 
     def apply(self, radiance: torch.Tensor, params: dict) -> torch.Tensor:
         o = self.optics
         o._check_input(radiance)
-        psf = o.psf_for(params["zernike_um"], defocus_diopters=params["defocus_diopters"], dtype=radiance.dtype)
+        pupils = params.get("pupil_diameter_mm")
+        stop_down = pupils is not None and bool((pupils < o.pupil_diameter_mm).any())
+        psf = o.psf_for(params["zernike_um"], defocus_diopters=params["defocus_diopters"],
+                        pupil_diameter_mm=pupils if stop_down else None, dtype=radiance.dtype)
         out = convolve_psf(radiance, psf, padding=o.padding)
-        return out * (o.irradiance_factor() * o.lens_transmittance()).to(radiance.dtype).reshape(1, -1, 1, 1)
+        factor = o.irradiance_factor(pupils if stop_down else None)
+        scale = (torch.as_tensor(factor, dtype=torch.float64).reshape(-1, 1) * o.lens_transmittance()[None])
+        return out * scale.to(device=radiance.device, dtype=radiance.dtype)[..., None, None]
 
 
 class RandomDisplay(_Random):

@@ -51,6 +51,43 @@ class TestRandomEye:
         y.sum().backward()
         assert torch.isfinite(x.grad).all()
 
+    def test_pupil_range_matches_a_layer_built_for_each_pupil(self):
+        # Independent reference: wavefront_psf prepares its own pupil grid for each calculation pupil
+        # (same fine spacing and sample count as the augmentation's shared grid), so the stopped-down PSF
+        # must equal it to round-off; the uniform-field irradiance scales with pi / (1 + 4 N^2), N = f/p.
+        aug = RandomEye(wavelengths_nm=WL, pixel_size_deg=2 / 60, pupil_diameter_mm=4.5, pupil_range_mm=(2.0, 4.0))
+        params = aug.generate_parameters(3, torch.Generator().manual_seed(5))
+        pupils = params["pupil_diameter_mm"]
+        assert pupils.shape == (3,) and bool(((pupils >= 2.0) & (pupils <= 4.0)).all())
+        o = aug.optics
+        assert o.pupil_diameter_mm == 4.0 and o.measured_pupil_diameter_mm == 4.5
+        psf = o.psf_for(params["zernike_um"], defocus_diopters=params["defocus_diopters"], pupil_diameter_mm=pupils)
+        for b in range(3):
+            fine = rt.wavefront_psf(params["zernike_um"][b], wavelengths_nm=WL, measured_pupil_diameter_mm=4.5,
+                                    pupil_diameter_mm=float(pupils[b]), num_samples=o.num_fine_samples,
+                                    sample_spacing_arcmin=o.fine_spacing_arcmin,
+                                    defocus_diopters=float(params["defocus_diopters"][b]))
+            k, s = o.psf_size_px, o.oversampling
+            ref = fine.reshape(WL.numel(), k, s, k, s).sum(dim=(-3, -1))
+            torch.testing.assert_close(psf[b], ref, rtol=1e-9, atol=1e-15)
+        x = torch.full((3, WL.numel(), 24, 24), 1e15, dtype=torch.float64)
+        y = aug(x, params=params)
+        f = 17.1883 / pupils
+        expected = (torch.pi / (1 + 4 * f ** 2))[:, None] * rt.lens_transmittance(WL)[None] * 1e15
+        torch.testing.assert_close(y[:, :, 5, 5], expected, rtol=1e-9, atol=0)
+        # the smallest pupil's diffraction sets the support: wider than a layer built at the largest pupil
+        fixed = RandomEye(wavelengths_nm=WL, pixel_size_deg=2 / 60, pupil_diameter_mm=4.5, pupil_range_mm=(4.0, 4.0))
+        assert o.psf_size_px > fixed.optics.psf_size_px
+
+    def test_pupil_range_bad_arguments(self):
+        with pytest.raises(ValueError, match="pupil_range_mm"):
+            RandomEye(wavelengths_nm=WL, pixel_size_deg=2 / 60, pupil_diameter_mm=3.0, pupil_range_mm=(2.0, 4.0))
+        with pytest.raises(ValueError, match="pupil_range_mm"):
+            RandomEye(wavelengths_nm=WL, pixel_size_deg=2 / 60, pupil_range_mm=(0.0, 2.0))
+        with pytest.raises(ValueError, match="pupil_diameter_mm must be <="):
+            rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=2 / 60).psf_for(
+                torch.zeros(1, 15, dtype=torch.float64), pupil_diameter_mm=3.5)
+
 
 class TestRandomDisplay:
     def test_p0_and_choices(self):

@@ -173,24 +173,25 @@ def _coefficients_per_wavelength(zernike_um: torch.Tensor, n_coeff: int, wl: tor
     return c + add
 
 
-def _grid_values(values: torch.Tensor, sampling: PupilSampling, n: int) -> torch.Tensor:
-    """Scatter ``(B, L, M)`` in-pupil values onto ``(B, L, N, N)`` (zeros outside)."""
-    b, L, m = values.shape
-    idx = sampling.index.to(values.device)[None].expand(b, L, m)
-    out = torch.zeros(b, L, n * n + 1, dtype=values.dtype, device=values.device)
-    out = out.scatter(2, idx, values * sampling.valid.to(values.device))
-    return out[..., : n * n].reshape(b, L, n, n)
-
-
 def check_phase_sampling(wavefront_um: torch.Tensor, sampling: PupilSampling) -> None:
-    """Raise if the wavefront changes by >= λ/2 between neighbouring pupil samples (condition 2)."""
+    """Raise if the wavefront changes by >= λ/2 between neighbouring pupil samples (condition 2).
+
+    Works on the compact in-pupil samples: horizontal neighbours are consecutive flat indices, vertical
+    ones are ``N`` apart (found by a sorted search), so no N×N grid is built.
+    """
     n = sampling.num_samples
     with torch.no_grad():
-        w = _grid_values(wavefront_um.detach().to(torch.float64), sampling, n)
-        inside = _grid_values(torch.ones_like(wavefront_um[:1], dtype=torch.float64), sampling, n) > 0
-        dxw = (w[..., :, 1:] - w[..., :, :-1]).abs() * (inside[..., :, 1:] & inside[..., :, :-1])
-        dyw = (w[..., 1:, :] - w[..., :-1, :]).abs() * (inside[..., 1:, :] & inside[..., :-1, :])
-        step = torch.maximum(dxw.flatten(-2).amax(-1), dyw.flatten(-2).amax(-1))      # (B, L) µm
+        w = wavefront_um.detach()
+        idx = sampling.index.to(w.device)                                   # (L, M), ascending, padding = N*N
+        valid = sampling.valid.to(w.device)
+        m = idx.shape[-1]
+        h_ok = ((idx[:, 1:] - idx[:, :-1]) == 1) & valid[:, 1:] & valid[:, :-1]
+        dh = ((w[..., 1:] - w[..., :-1]).abs() * h_ok).amax(-1) if m > 1 else w.new_zeros(w.shape[:-1])
+        below = idx + n
+        pos = torch.searchsorted(idx, below).clamp(max=m - 1)
+        v_ok = (torch.gather(idx, 1, pos) == below) & valid & torch.gather(valid, 1, pos)
+        dv = ((w - torch.gather(w, -1, pos.expand(w.shape))).abs() * v_ok).amax(-1)
+        step = torch.maximum(dh, dv).to(torch.float64)                       # (B, L) µm
         waves = step / (sampling.wavelengths_nm.to(step) * 1e-3)
         worst = float(waves.max())
     if worst >= 0.5:
@@ -203,8 +204,19 @@ def check_phase_sampling(wavefront_um: torch.Tensor, sampling: PupilSampling) ->
 
 def psf_from_pupil(zernike_um: torch.Tensor, sampling: PupilSampling, *, measured_wavelength_nm: float = 550.0,
                    measured_pupil_diameter_mm: float, lca: bool = True, defocus_diopters=0.0,
-                   stiles_crawford_rho_per_mm2: float | None = None, check_sampling: bool = True) -> torch.Tensor:
-    """PSFs ``(B, L, N, N)`` (each summing to 1) for coefficients ``(B, J)`` on a prepared :class:`PupilSampling`."""
+                   stiles_crawford_rho_per_mm2: float | None = None, check_sampling: bool = True,
+                   aperture_diameter_mm=None, normalize: bool = True) -> torch.Tensor:
+    """PSFs ``(B, L, N, N)`` (each summing to 1) for coefficients ``(B, J)`` on a prepared :class:`PupilSampling`.
+
+    ``aperture_diameter_mm`` (``(B,)``, each <= the sampling's calculation pupil) stops each eye down to its
+    own pupil inside the prepared grid: the pupil function is cut to ``r <= d_b / 2``, which equals a
+    sampling prepared for ``d_b`` on the same grid (the aliasing conditions hold a fortiori).
+    ``normalize=False`` leaves the sum to the caller (who normalises after pixel integration).
+
+    The centring (``fftshift``) is done by a linear phase on the pupil samples before the FFT: a shift of
+    ``c = N//2`` output samples is the factor ``exp(2πi c (row + col) / N)`` on the input, reduced modulo
+    2π in float64 so it costs no precision in float32.
+    """
     n = sampling.num_samples
     dtype = zernike_um.dtype
     dev = zernike_um.device
@@ -222,11 +234,28 @@ def psf_from_pupil(zernike_um: torch.Tensor, sampling: PupilSampling, *, measure
     amp = torch.ones_like(phase)
     if stiles_crawford_rho_per_mm2:
         amp = amp * 10.0 ** (-float(stiles_crawford_rho_per_mm2) * sampling.r2_mm2.to(dtype=dtype, device=dev))
-    re = _grid_values(amp * torch.cos(phase), sampling, n)
-    im = _grid_values(amp * torch.sin(phase), sampling, n)
-    field = torch.fft.fft2(torch.complex(re, im))
-    inten = field.real ** 2 + field.imag ** 2
-    psf = torch.fft.fftshift(inten, dim=(-2, -1))
+    if aperture_diameter_mm is not None:
+        d = torch.as_tensor(aperture_diameter_mm, dtype=torch.float64).to(dev).reshape(-1)
+        if d.numel() not in (1, zernike_um.shape[0]):
+            raise ValueError(f"aperture_diameter_mm must be a scalar or ({zernike_um.shape[0]},), got shape "
+                             f"{tuple(d.shape)}")
+        if not bool(torch.isfinite(d).all()) or bool((d <= 0).any()):
+            raise ValueError(f"aperture_diameter_mm must be finite and > 0, got {d.tolist()}")
+        inside = sampling.r2_mm2.to(dev)[None] <= (d / 2).reshape(-1, 1, 1) ** 2 * (1 + 1e-12)      # (B, L, M)
+        if bool((inside & sampling.valid.to(dev)[None]).sum(-1).min() < 4):
+            raise ValueError(f"aperture_diameter_mm={d.min().item():g} covers fewer than 4 pupil samples")
+        amp = amp * inside.to(dtype)
+    # the pupil function on the N×N grid; padding entries land in the dummy slot N*N, which is dropped
+    idx = sampling.index.to(dev)
+    ramp = torch.remainder((2 * math.pi * (n // 2) / n) * (idx // n + idx % n).to(torch.float64), 2 * math.pi)
+    pupil = torch.polar(amp, phase + ramp.to(dtype))
+    b, L, m = pupil.shape
+    grid = torch.zeros(b, L, n * n + 1, dtype=pupil.dtype, device=dev)
+    grid = grid.scatter(2, idx[None].expand(b, L, m), pupil)[..., : n * n].reshape(b, L, n, n)
+    field = torch.view_as_real(torch.fft.fft2(grid))
+    psf = (field * field).sum(-1)
+    if not normalize:
+        return psf
     return psf / psf.sum(dim=(-2, -1), keepdim=True)
 
 

@@ -84,6 +84,14 @@ def _fast_size(n: int) -> int:
         m += 1
 
 
+def _is_smooth(n: int, primes=(2, 3, 5, 7)) -> bool:
+    """True when n has no prime factor beyond ``primes``."""
+    for p in primes:
+        while n % p == 0:
+            n //= p
+    return n == 1
+
+
 def max_wavefront_slope_mrad(coefficients_um: torch.Tensor, *, measured_pupil_diameter_mm: float,
                              pupil_diameter_mm: float, n_rings: int = 24, n_angles: int = 48) -> float:
     """Largest |∇W| (µm/mm = mrad) over the calculation pupil for coefficients ``(..., J)``."""
@@ -286,6 +294,13 @@ class WavefrontOptics(nn.Module):
                     f"({math.degrees(radius_rad):.3g} deg): the optics cannot be represented at this sampling; "
                     "use finer pixels or leave the optics out")
             k = 2 * math.ceil(radius_rad / pix_rad) + 1
+            # widen the support (by at most a few pixels) so the fine grid s·K has only small prime factors:
+            # the pupil FFT of an N with a large prime factor is 2-3x slower (e.g. N = 261 = 9·29)
+            bumped = k
+            while not _is_smooth(s * bumped) and bumped < k + 16:
+                bumped += 2
+            if _is_smooth(s * bumped) and s * bumped <= int(max_fine_samples):
+                k = bumped
         else:
             k = int(psf_size_px)
             if k < 1 or k % 2 == 0:
@@ -328,21 +343,26 @@ class WavefrontOptics(nn.Module):
         return PupilSampling(self._num_samples, self.pupil_index, self.pupil_valid, self.pupil_basis,
                              self.pupil_r2_mm2, self.pupil_dx_mm, self.wavelengths_nm)
 
-    def _fine_psf(self, dtype) -> torch.Tensor:
+    def _fine_psf(self, dtype, normalize: bool = True) -> torch.Tensor:
         """``(B or 1, L, sK, sK)`` PSFs at the fine spacing, from the current parameters."""
         z = self.zernike_um.to(dtype)
         return psf_from_pupil(z if z.ndim == 2 else z[None], self._sampling(),
                               measured_wavelength_nm=self.measured_wavelength_nm,
                               measured_pupil_diameter_mm=self.measured_pupil_diameter_mm, lca=self.lca,
                               defocus_diopters=self.defocus_diopters.to(dtype),
-                              stiles_crawford_rho_per_mm2=self.stiles_crawford_rho)
+                              stiles_crawford_rho_per_mm2=self.stiles_crawford_rho, normalize=normalize)
 
-    def psf_for(self, zernike_um: torch.Tensor, *, defocus_diopters=None, dtype=torch.float64) -> torch.Tensor:
+    def psf_for(self, zernike_um: torch.Tensor, *, defocus_diopters=None, pupil_diameter_mm=None,
+                dtype=torch.float64) -> torch.Tensor:
         """Pixel-grid PSFs ``(B, L, K, K)`` for other eyes ``(B, J)`` on this layer's sampling plan (pupil,
         wavelengths, pixel size, support): the batched path of random-eye augmentation.
 
-        ``defocus_diopters`` (scalar or ``(B,)``) replaces the layer's own extra defocus. Eyes whose blur
-        exceeds the support the layer was built for raise the pupil-sampling error.
+        ``defocus_diopters`` (scalar or ``(B,)``) replaces the layer's own extra defocus.
+        ``pupil_diameter_mm`` (scalar or ``(B,)``, each <= this layer's ``pupil_diameter_mm``) stops each eye
+        down to its own calculation pupil on the same grid (the coefficients stay defined over
+        ``measured_pupil_diameter_mm``); the support must then have been sized for the smallest pupil's
+        diffraction (``psf_size_px``). Eyes whose blur exceeds the support the layer was built for raise the
+        pupil-sampling error.
         """
         z = _checks.check_finite(_checks.as_tensor(zernike_um, "zernike_um", dtype=dtype), "zernike_um")
         _checks.check_ndim(z, "zernike_um", 2, "(B, J)")
@@ -352,20 +372,29 @@ class WavefrontOptics(nn.Module):
         z = nn.functional.pad(z, (0, n_coeff - z.shape[1]))
         d = self.defocus_diopters.to(dtype) if defocus_diopters is None else torch.as_tensor(defocus_diopters,
                                                                                              dtype=dtype)
+        aperture = None
+        if pupil_diameter_mm is not None:
+            aperture = torch.as_tensor(pupil_diameter_mm, dtype=torch.float64).reshape(-1)
+            if bool((aperture > self.pupil_diameter_mm * (1 + 1e-12)).any()):
+                raise ValueError(f"pupil_diameter_mm must be <= this layer's pupil ({self.pupil_diameter_mm:g} mm), "
+                                 f"got max {float(aperture.max()):g}")
         fine = psf_from_pupil(z, self._sampling(), measured_wavelength_nm=self.measured_wavelength_nm,
                               measured_pupil_diameter_mm=self.measured_pupil_diameter_mm, lca=self.lca,
-                              defocus_diopters=d, stiles_crawford_rho_per_mm2=self.stiles_crawford_rho)
+                              defocus_diopters=d, stiles_crawford_rho_per_mm2=self.stiles_crawford_rho,
+                              aperture_diameter_mm=aperture, normalize=False)
         return self._pixel_psf(fine)
 
     def _compute_psf(self, dtype) -> torch.Tensor:
-        psf = self._pixel_psf(self._fine_psf(dtype))
+        psf = self._pixel_psf(self._fine_psf(dtype, normalize=False))
         return psf if self._batched_eye else psf[0]
 
     def _pixel_psf(self, fine: torch.Tensor) -> torch.Tensor:
-        """Fine ``(B, L, sK, sK)`` PSFs -> pixel-grid ``(B, L, K, K)`` (area or point sampling)."""
+        """Fine ``(B, L, sK, sK)`` PSFs (any normalisation) -> pixel-grid ``(B, L, K, K)`` summing to 1 (area
+        or point sampling)."""
         k, s = self.psf_size_px, self.oversampling
         if self.psf_sampling == "area":
             psf = fine.reshape(*fine.shape[:-2], k, s, k, s).sum(dim=(-3, -1))
+            psf = psf / psf.sum(dim=(-2, -1), keepdim=True)
         else:
             spec = torch.fft.fftshift(torch.fft.fft2(torch.fft.ifftshift(fine, dim=(-2, -1))), dim=(-2, -1))
             c = self.num_fine_samples // 2
@@ -403,9 +432,13 @@ class WavefrontOptics(nn.Module):
         return self._otf_for(psf, tuple(int(v) for v in image_size))
 
     # ----- forward -----
-    def irradiance_factor(self) -> float:
-        """π / (1 + 4 N² (1 + |m|)²) with N = focal length / pupil diameter (sr)."""
-        n = self.focal_length_mm / self.pupil_diameter_mm
+    def irradiance_factor(self, pupil_diameter_mm=None):
+        """π / (1 + 4 N² (1 + |m|)²) with N = focal length / pupil diameter (sr): a float for this layer's
+        pupil, or a float64 tensor for a tensor of pupils ``pupil_diameter_mm``."""
+        if pupil_diameter_mm is None:
+            n = self.focal_length_mm / self.pupil_diameter_mm
+            return math.pi / (1 + 4 * n ** 2 * (1 + abs(self.magnification)) ** 2)
+        n = self.focal_length_mm / torch.as_tensor(pupil_diameter_mm, dtype=torch.float64)
         return math.pi / (1 + 4 * n ** 2 * (1 + abs(self.magnification)) ** 2)
 
     def lens_transmittance(self) -> torch.Tensor:

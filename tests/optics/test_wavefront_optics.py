@@ -152,7 +152,7 @@ class TestLearnable:
             loss = ((model(x) - y) / y.mean()).pow(2).mean()
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
         assert losses[-1] < 0.1 * losses[0]
         assert abs(float(model.defocus_diopters) - 0.4) < 0.1
 
