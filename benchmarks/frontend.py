@@ -11,7 +11,7 @@ import torch
 
 import retinatorch as rt
 from _timing import best_time
-from retinatorch.optics.wavefront_optics import _fast_size
+from retinatorch.optics.wavefront_optics import _padded_size
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -33,7 +33,7 @@ def main():
             t_low = best_time(lambda: fe(rgb))
             t_spec = best_time(lambda: fe.forward_spectral(rgb))
             k = fe.optics.psf_size_px
-            n = _fast_size(256 + 2 * (k // 2))
+            n = _padded_size(256, k)
             x = torch.rand(8, 3, n, n)
             y = torch.rand(8, 3 * fe.sampler.qe_rank, n, n // 2 + 1, dtype=torch.complex64)
             floor = best_time(lambda: torch.fft.rfft2(x)) + best_time(lambda: torch.fft.irfft2(y, s=(n, n)))

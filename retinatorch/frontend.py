@@ -29,7 +29,7 @@ from torch import nn
 from . import _checks
 from .mosaic import ConeMosaic, ConeMosaicSampling
 from .optics import WavefrontOptics
-from .optics.wavefront_optics import _fast_size
+from .optics.wavefront_optics import _padded_size
 from .photocurrent import PhotocurrentODE
 from .scene import DisplayToSpectral
 from .spectral import luminance_cd_m2, quanta_to_energy, wavelengths_nm as _grid
@@ -219,21 +219,21 @@ class FrontEnd(nn.Module):
         kern = self.effective_kernels(lin.dtype)                                         # (3, R, P, K, K)
         c, r, _, k, _ = kern.shape
         half = k // 2
-        hp, wp = _fast_size(h + 2 * half), _fast_size(w + 2 * half)
+        hp, wp = _padded_size(h, k), _padded_size(w, k)
         if self.optics.padding == "mean":
             mu = lin.mean(dim=(-2, -1), keepdim=True)                                    # (B, P, 1, 1)
             x = lin - mu
         else:
             mu = None
             x = lin
-        x = nn.functional.pad(x, (half, wp - w - half, half, hp - h - half))
+        x = nn.functional.pad(x, (0, wp - w, 0, hp - h))
         kp = nn.functional.pad(kern.reshape(c * r, p, k, k), (0, wp - k, 0, hp - k))
         otf = torch.fft.rfft2(torch.roll(kp, shifts=(-half, -half), dims=(-2, -1)))      # (3R, P, F1, F2)
         xf = torch.fft.rfft2(x)                                                          # (B, P, F1, F2)
         spec = xf[:, :1] * otf[None, :, 0]             # Σ_k over the few primaries: broadcast multiply-adds
         for kk in range(1, p):                         # (an einsum here was 8x slower on CPU)
             spec = spec + xf[:, kk:kk + 1] * otf[None, :, kk]
-        y = torch.fft.irfft2(spec, s=(hp, wp))[..., half:half + h, half:half + w]        # (B, 3R, H, W)
+        y = torch.fft.irfft2(spec, s=(hp, wp))[..., :h, :w]                              # (B, 3R, H, W)
         const = self.ambient_term(lin.dtype).reshape(1, c * r, 1, 1)
         if mu is not None:
             const = const + torch.einsum("bp,op->bo", mu[..., 0, 0], kern.reshape(c * r, p, -1).sum(-1))[..., None, None]

@@ -22,8 +22,9 @@ How the PSF is put on the image's pixel grid (pixel pitch ``a``):
 * ``psf_sampling="area"`` (default) sums the ``s×s`` fine samples of each pixel: the exact image of
   square (display) pixels, non-negative. ``"point"`` keeps the central ``K×K`` frequencies
   (band-limited resampling): the OTF sampled at the image's frequencies, as ISETBio interpolates it.
-* The image is padded by ``K//2`` on each side (with its per-band mean by default, as ISETBio pads
-  with the mean) to a fast FFT size, so nothing wraps around; the output keeps ``H×W``.
+* The image is padded (with its per-band mean by default, as ISETBio pads with the mean) to a fast FFT
+  size of at least ``H + K//2``, which is enough for nothing to wrap around (:func:`_padded_size`);
+  the output keeps ``H×W``.
 
 References:
     Goodman (2005) Introduction to Fourier Optics, 3rd ed.
@@ -84,6 +85,17 @@ def _fast_size(n: int) -> int:
         m += 1
 
 
+def _padded_size(n: int, k: int) -> int:
+    """FFT length for an exact linear convolution of ``n`` samples with a centred kernel of odd size ``k``.
+
+    The signal sits at ``[0, n)`` with zeros after it and the kernel is rolled so its centre is at 0; the
+    circular result on ``[0, n)`` has no wrap-around when the length is >= ``n + k//2`` (an offset ``d``
+    with ``|d| <= n - 1`` only aliases with ``d ± N``, outside the kernel's ``[-k//2, k//2]``): half the
+    padding of a symmetric ``k//2`` on each side.
+    """
+    return _fast_size(max(n + k // 2, k))
+
+
 def _is_smooth(n: int, primes=(2, 3, 5, 7)) -> bool:
     """True when n has no prime factor beyond ``primes``."""
     for p in primes:
@@ -128,7 +140,7 @@ def convolve_psf(radiance: torch.Tensor, psf: torch.Tensor, *, padding: str = "m
     b, L, h, w = radiance.shape
     k = psf.shape[-1]
     half = k // 2
-    hp, wp = _fast_size(h + 2 * half), _fast_size(w + 2 * half)
+    hp, wp = _padded_size(h, k), _padded_size(w, k)
     if padding == "mean":
         mu = radiance.mean(dim=(-2, -1), keepdim=True)
         x = radiance - mu
@@ -137,12 +149,12 @@ def convolve_psf(radiance: torch.Tensor, psf: torch.Tensor, *, padding: str = "m
         x = radiance
     else:
         raise ValueError(f"padding must be 'mean' or 'zero', got {padding!r}")
-    x = nn.functional.pad(x, (half, wp - w - half, half, hp - h - half))
+    x = nn.functional.pad(x, (0, wp - w, 0, hp - h))
     if otf is None:
         kern = nn.functional.pad(psf.to(radiance.dtype), (0, wp - k, 0, hp - k))
         kern = torch.roll(kern, shifts=(-half, -half), dims=(-2, -1))
         otf = torch.fft.rfft2(kern)
-    out = torch.fft.irfft2(torch.fft.rfft2(x) * otf.to(device=x.device), s=(hp, wp))[..., half:half + h, half:half + w]
+    out = torch.fft.irfft2(torch.fft.rfft2(x) * otf.to(device=x.device), s=(hp, wp))[..., :h, :w]
     if mu is not None:
         out = out + mu
     return out
@@ -418,7 +430,7 @@ class WavefrontOptics(nn.Module):
         h, w = image_size
         k = psf.shape[-1]
         half = k // 2
-        hp, wp = _fast_size(h + 2 * half), _fast_size(w + 2 * half)
+        hp, wp = _padded_size(h, k), _padded_size(w, k)
         kern = nn.functional.pad(psf, (0, wp - k, 0, hp - k))
         return torch.fft.rfft2(torch.roll(kern, shifts=(-half, -half), dims=(-2, -1)))
 

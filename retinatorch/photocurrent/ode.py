@@ -5,7 +5,7 @@ Model: :mod:`retinatorch.photocurrent.biophys`. Time grid: the input ``rate[:, k
 state's current). ``initial="steady"`` adapts each cone to its first input value (the true fixed
 point), ``"dark"`` starts in darkness, or pass a state tensor ``(B, N, 5)``.
 
-Methods: ``"exponential"`` (default; exact for the linear stages, exponential midpoint for the rest,
+Methods: ``"exponential"`` (default; exact for the linear stages, a second-order exponential scheme for the rest,
 stable at any light level at dt = 1 ms, see :mod:`retinatorch.photocurrent.solvers`), or any
 torchdiffeq method (``"dopri5"``, ``"rk4"``, ``"euler"``, ...) with ``rtol``/``atol``; ``adjoint=True``
 uses ``torchdiffeq.odeint_adjoint`` (torchdiffeq methods only). ``compile=True`` runs the exponential
@@ -160,7 +160,10 @@ class PhotocurrentODE(nn.Module):
         else:
             out = torchdiffeq_integrate(self.rhs, state0, rate.transpose(1, 2), dt, method=self.method,
                                         rtol=self.rtol, atol=self.atol, adjoint=self.adjoint).transpose(1, 2)
-        if out.numel() and not all(bool(torch.isfinite(v)) for v in out.detach().aminmax()):
+        # the exponential scheme carries a non-finite value forward to the last step (every update is a
+        # combination of the previous state), so its last row is checked; other methods are checked whole
+        checked = out[:, -1] if self.method == "exponential" else out
+        if checked.numel() and not all(bool(torch.isfinite(v)) for v in checked.detach().aminmax()):
             raise ValueError(f"method {self.method!r} diverged (non-finite current) at dt_s={dt:g} for rates up to "
                              f"{float(rate.max()):.3g} R*/s: the model is stiff in bright light (explicit steps are "
                              "unstable above ~1e-4 s at 1e6 R*/s); use method='exponential' or a smaller step")

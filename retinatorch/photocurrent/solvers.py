@@ -1,6 +1,6 @@
-r"""Integrators for the cone model: the exponential midpoint scheme (default) and torchdiffeq's methods.
+r"""Integrators for the cone model: the exponential scheme (default) and torchdiffeq's methods.
 
-Exponential midpoint ("exponential"): over a step of length Δt the input X is constant, so the
+Exponential scheme ("exponential"): over a step of length Δt the input X is constant, so the
 linear opsin/PDE pair is integrated *exactly*:
 
 .. math::
@@ -9,16 +9,19 @@ linear opsin/PDE pair is integrated *exactly*:
     P(t) = P_\infty + (P_0 - P_\infty)e^{-\phi t} + (R_0 - R_\infty)\frac{e^{-\sigma t} - e^{-\phi t}}{\phi - \sigma}
 
 (:math:`t e^{-\phi t}` when σ = φ, as in the peripheral parameters), with :math:`R_\infty = GX/\sigma`,
-:math:`P_\infty = (R_\infty + \eta)/\phi`. Each of the other equations is linear in its own state,
-:math:`\dot y = a - b y`, and is advanced with
+:math:`P_\infty = (R_\infty + \eta)/\phi`; :math:`R(\Delta t)`, :math:`P(\Delta t)` and
+:math:`\int_0^{\Delta t} P\,dt` are linear in (X, R₀, P₀) with precomputed non-negative coefficients.
+Each of the other equations is linear in its own state, :math:`\dot y = a - b y`, and is advanced with
 
-.. math:: y(\Delta t) = y_0 e^{-\bar b \Delta t} + \frac{a}{\bar b}\,(1 - e^{-\bar b \Delta t})
+.. math:: y(\Delta t) = y_0 e^{-\bar b \Delta t} + a\,\Delta t\,\frac{1 - e^{-\bar b \Delta t}}{\bar b\,\Delta t}
 
-where for cGMP :math:`\bar b\,\Delta t = \int_0^{\Delta t} P\,dt` is exact and the couplings
-:math:`a` (synthesis :math:`s(C)`, calcium influx, buffer exchange) are taken at a predicted half-step
-state (second order). Every update is a convex combination of non-negative quantities, so the
-scheme is stable at any light level and step, keeps fixed points exactly, and never produces NaN:
-at 10⁸ R*/s the cGMP decay factor underflows to 0 and g relaxes to s/P as it should.
+where for cGMP :math:`\bar b\,\Delta t = \int_0^{\Delta t} P\,dt` is exact and its synthesis :math:`s(C)` is
+taken at the half-step calcium :math:`C_{1/2} = C_0 e^{-\beta\Delta t/2} + (qk u_0/\beta)(1 - e^{-\beta\Delta t/2})`;
+the slow calcium relaxes towards :math:`C_{1/2}`, and the calcium influx :math:`q k u` is averaged over the
+step by the trapezoidal rule (second order overall: 0.005% of the dark current from LSODA at Δt = 1 ms).
+One exponential and three divisions per cone and step. Every update is a combination of non-negative
+quantities, so the scheme is stable at any light level and step, keeps fixed points exactly, and never
+produces NaN: at 10⁸ R*/s the cGMP decay factor underflows to 0 and g relaxes to s/P as it should.
 
 References:
     Hochbruck & Ostermann (2010) Exponential integrators. Acta Numer. 19, 209, doi:10.1017/S0962492910000048.
@@ -49,53 +52,63 @@ def _linear_pair_coefficients(sigma: float, phi: float, h: float) -> tuple:
     return es, ef, cross, (1 - ef) / phi, cross_int
 
 
-_CONSTANTS = ("gain_over_sigma", "eta", "inv_phi", "h", "hh", "es", "ef", "cross", "omf", "ci", "omf_h", "ci_h",
-              "s_max", "inv_kgc", "inv_cd", "qkb", "eb", "eb_h", "ebs", "ebs_h", "k")
+_CONSTANTS = ("r_es", "r_x", "p_ef", "p_r", "p_x", "p_0", "i_p", "i_r", "i_x", "i_0", "s_max_h", "inv_kgc",
+              "inv_cd", "ca_e_h", "ca_u_h", "ca_e", "ca_u", "cs_e", "cs_1me", "k")
+
+
+def _advance(r, pde, ca, cs, g, u, x, c, h_exp: float, n: float):
+    """One exponential step (module docstring); ``u = g^h/(1 + C_s/c_dark)`` is carried along.
+
+    ``c`` is the 1-D tensor of :data:`_CONSTANTS` from :func:`_constants` (a tensor, so a compiled step
+    serves every step size); the Hill exponents ``h_exp`` and ``n`` are plain floats. The exact opsin/PDE
+    update and ``∫P dt`` are linear in (x, R, P) with precomputed non-negative coefficients; calcium at the
+    half step (from the influx at the start) sets the cGMP synthesis; the calcium influx q k u is averaged
+    over the step by the trapezoidal rule. Returns the new state.
+    """
+    (r_es, r_x, p_ef, p_r, p_x, p_0, i_p, i_r, i_x, i_0, s_max_h, inv_kgc, inv_cd, ca_e_h, ca_u_h, ca_e, ca_u,
+     cs_e, cs_1me, _k) = c.to(x.dtype).unbind()
+    int_p = x * i_x + i_0 + pde * i_p + r * i_r                # exact ∫ P dt over the step
+    decay = torch.exp(-int_p)
+    # (1 - e^{-z})/z: the quotient (its rounding error eps/z multiplies a term of size ~z, so it stays at
+    # eps), and 1 - z/2 below 1e-4 (error < z²/6), where 1 - e^{-z} loses all digits in float32
+    phi1 = torch.where(int_p < 1e-4, 1 - 0.5 * int_p, (1 - decay) / int_p.clamp(min=1e-4))
+    ca_half = ca * ca_e_h + u * ca_u_h
+    g_new = g * decay + s_max_h * phi1 / (1 + _ipow(ca_half * inv_kgc, n))
+    cs_new = cs * cs_e + ca_half * cs_1me
+    u_new = _ipow(g_new, h_exp) / (1 + cs_new * inv_cd)
+    ca_new = ca * ca_e + (u + u_new) * ca_u
+    r_new = r * r_es + x * r_x
+    p_new = x * p_x + p_0 + pde * p_ef + r * p_r
+    return r_new, p_new, ca_new, cs_new, g_new, u_new
 
 
 def _step(r, pde, ca, cs, g, u, x, c, h_exp: float, n: float):
-    """One exponential-midpoint step (module docstring); ``u = g^h/(1 + C_s/c_dark)`` is carried along.
-
-    ``c`` is the 1-D tensor of :data:`_CONSTANTS` from :func:`_constants` (a tensor, so a compiled step
-    serves every step size); the Hill exponents ``h_exp`` and ``n`` are plain floats. The calcium
-    influx q k u is averaged over the step with Simpson's rule.
-    Returns the new state and the largest relative PDE change over the step (for the substep check).
-    """
-    (gain_over_sigma, eta, inv_phi, h, hh, es, ef, cross, omf, ci, omf_h, ci_h, s_max, inv_kgc,
-     inv_cd, qkb, eb, eb_h, ebs, ebs_h, _k) = c.to(x.dtype).unbind()
-    r_inf = gain_over_sigma * x
-    p_inf = (r_inf + eta) * inv_phi
-    dr = r - r_inf
-    dp = pde - p_inf
-    # predictor: half step
-    int_p_half = p_inf * hh + dp * omf_h + dr * ci_h
-    syn = s_max / (1 + _ipow(ca * inv_kgc, n))
-    g_half = g * torch.exp(-int_p_half) - syn * hh * torch.expm1(-int_p_half) / int_p_half
-    ca_half = ca * eb_h + qkb * u * (1 - eb_h)
-    cs_half = cs * ebs_h + ca * (1 - ebs_h)
-    u_half = _ipow(g_half, h_exp) / (1 + cs_half * inv_cd)
-    # corrector: full step with couplings at the half step
-    int_p = p_inf * h + dp * omf + dr * ci
-    syn_half = s_max / (1 + _ipow(ca_half * inv_kgc, n))
-    g_new = g * torch.exp(-int_p) - syn_half * h * torch.expm1(-int_p) / int_p
-    cs_new = cs * ebs + ca_half * (1 - ebs)
-    u_new = _ipow(g_new, h_exp) / (1 + cs_new * inv_cd)
-    ca_new = ca * eb + qkb * (1 - eb) * (u + 4 * u_half + u_new) * (1.0 / 6.0)
-    r_new = r_inf + dr * es
-    p_new = p_inf + dp * ef + dr * cross
+    """:func:`_advance` plus the largest relative PDE change over the step (for the substep check)."""
+    r, p_new, ca, cs, g, u = _advance(r, pde, ca, cs, g, u, x, c, h_exp, n)
     change = ((p_new - pde).abs() / torch.minimum(p_new, pde)).amax()
-    return r_new, p_new, ca_new, cs_new, g_new, u_new, change
+    return r, p_new, ca, cs, g, u, change
 
 
-def _chunk(r, pde, ca, cs, g, u, xs, c, h_exp: float, n_exp: float):
-    """``xs.shape[0]`` consecutive :func:`_step` s (unrolled when compiled: one call per chunk instead of per
-    step); returns the final state, the stacked ``u`` after each step and the largest PDE change."""
+def _chunk(r, pde, ca, cs, g, u, xs, c, h_exp: float, n_exp: float, max_change: float | None, out=None):
+    """``xs.shape[0]`` consecutive :func:`_advance` s (unrolled when compiled: one call per chunk instead of
+    per step); returns the final state, the currents ``-k u`` after each step (stacked) and each cone's
+    largest excess of the PDE change over ``max_change``, ``max(|ΔP| - max_change · min(P_new, P))`` over
+    the steps (> 0: a step changed P by more than ``max_change``, relative; division-free and pointwise, so
+    it fuses into the main loop; the caller reduces it over cones), or None without a threshold."""
     us, worst = [], None
+    neg_k = -c[-1].to(xs.dtype)
     for i in range(xs.shape[0]):
-        r, pde, ca, cs, g, u, change = _step(r, pde, ca, cs, g, u, xs[i], c, h_exp, n_exp)
-        us.append(u)
-        worst = change if worst is None else torch.maximum(worst, change)
-    return r, pde, ca, cs, g, u, torch.stack(us), worst
+        r, p_new, ca, cs, g, u = _advance(r, pde, ca, cs, g, u, xs[i], c, h_exp, n_exp)
+        if max_change is not None:
+            excess = (p_new - pde).abs() - max_change * torch.minimum(p_new, pde)    # per cone: fused
+            worst = excess if worst is None else torch.maximum(worst, excess)
+        pde = p_new
+        us.append(u * neg_k)
+    currents = torch.stack(us)
+    if out is not None:                 # written in place (no autograd): saves a copy outside the graph
+        out.copy_(currents)
+        currents = None
+    return r, pde, ca, cs, g, u, currents, worst
 
 
 def _constants(rhs: BiophysicalRHS, like: torch.Tensor, h: float) -> torch.Tensor:
@@ -109,13 +122,18 @@ def _constants(rhs: BiophysicalRHS, like: torch.Tensor, h: float) -> torch.Tenso
     sigma, phi, beta, beta_slow = (float(getattr(rhs, x)) for x in ("sigma", "phi", "beta", "beta_slow"))
     q, s_max = rhs.derived(f64)
     es, ef, cross, omf, ci = _linear_pair_coefficients(sigma, phi, h)
-    _, _, _, omf_h, ci_h = _linear_pair_coefficients(sigma, phi, h / 2)
+    gos, eta = val("gain") / sigma, val("eta")
+    # R(h) = R es + x G/σ (1 - es);  P(h) = P_inf (1 - ef) + P ef + (R - R_inf) cross;
+    # ∫P = P_inf (h - omf) + P omf + (R - R_inf) ci,  R_inf = x G/σ, P_inf = (R_inf + η)/φ
+    # (every coefficient below is >= 0: (1-ef)/φ >= cross and (h-omf)/φ >= ci)
+    eb, eb_h, ebs = math.exp(-beta * h), math.exp(-beta * h / 2), math.exp(-beta_slow * h)
+    qkb = q * val("k") / beta
     values = {
-        "gain_over_sigma": val("gain") / sigma, "eta": val("eta"), "inv_phi": 1.0 / phi, "h": h, "hh": h / 2,
-        "es": es, "ef": ef, "cross": cross, "omf": omf, "ci": ci, "omf_h": omf_h, "ci_h": ci_h,
-        "s_max": s_max, "inv_kgc": 1 / val("k_gc"), "inv_cd": 1 / val("c_dark"),
-        "qkb": q * val("k") / beta, "eb": math.exp(-beta * h), "eb_h": math.exp(-beta * h / 2),
-        "ebs": math.exp(-beta_slow * h), "ebs_h": math.exp(-beta_slow * h / 2), "k": val("k"),
+        "r_es": es, "r_x": gos * (1 - es), "p_ef": ef, "p_r": cross, "p_x": gos * ((1 - ef) / phi - cross),
+        "p_0": eta * (1 - ef) / phi, "i_p": omf, "i_r": ci, "i_x": gos * ((h - omf) / phi - ci),
+        "i_0": eta * (h - omf) / phi, "s_max_h": s_max * h, "inv_kgc": 1 / val("k_gc"), "inv_cd": 1 / val("c_dark"),
+        "ca_e_h": eb_h, "ca_u_h": qkb * (1 - eb_h), "ca_e": eb, "ca_u": qkb * (1 - eb) / 2, "cs_e": ebs,
+        "cs_1me": 1 - ebs, "k": val("k"),
     }
     return torch.stack([torch.as_tensor(values[name], dtype=torch.float64, device=like.device)
                         for name in _CONSTANTS])
@@ -142,33 +160,42 @@ def exponential_integrate(rhs: BiophysicalRHS, state0: torch.Tensor, rate: torch
     c = consts[substeps]
     inv_cd, k_pa = (c[_CONSTANTS.index(x)].to(state0.dtype) for x in ("inv_cd", "k"))
     h_exp, n_exp = float(rhs.h), float(rhs.n)
-    r, pde, ca, cs, g = (v.contiguous() for v in state0.unbind(-1))
+    lead = state0.shape[:-1]
+    # one flat (cones,) vector per state and a (T, cones) rate matrix with standard strides, so each chunk
+    # reads contiguous rows and every call sees the same layout (one compiled graph)
+    r, pde, ca, cs, g = (v.reshape(-1).contiguous() for v in state0.unbind(-1))
     u = _ipow(g.clamp(min=0), h_exp) / (1 + cs * inv_cd)
-    rate_t = rate.movedim(time_dim, 0)                        # a view: each rate_t[k] is one time step
+    rate_t = rate.movedim(time_dim, 0)
     T = rate_t.shape[0]
-    # preallocated time-major output written in place each step (autograd records slice copies)
+    rate_t = rate_t.reshape(T, -1)
+    if rate_t.numel() and rate_t.stride() != (rate_t.shape[1], 1):
+        rate_t = rate_t.contiguous()
+    # preallocated time-major output written in place (autograd records slice copies)
     out = torch.empty((T,) + u.shape, dtype=u.dtype, device=u.device)
     out[0] = -k_pa * u
     k = 0
+    in_place = not (torch.is_grad_enabled() and (rate.requires_grad or state0.requires_grad or
+                                                 any(p.requires_grad for p in rhs.parameters())))
     while k < T - 1:
         if chunk_fn is not None and substeps == 1 and k + chunk_size <= T - 1:
-            # standard strides whatever the input layout (size-1 dims keep odd strides otherwise): one graph
-            xs = rate_t[k:k + chunk_size].clone(memory_format=torch.contiguous_format)
-            *state, us, worst = chunk_fn(r, pde, ca, cs, g, u, xs, c, h_exp, n_exp)
-            if max_pde_change is None or float(worst) <= max_pde_change:
+            target = out[k + 1:k + 1 + chunk_size] if in_place else None
+            *state, currents, worst = chunk_fn(r, pde, ca, cs, g, u, rate_t[k:k + chunk_size], c, h_exp, n_exp,
+                                               max_pde_change, target)
+            if max_pde_change is None or float(worst.amax()) <= 0:
                 r, pde, ca, cs, g, u = state
-                out[k + 1:k + 1 + chunk_size] = -k_pa * us
+                if not in_place:
+                    out[k + 1:k + 1 + chunk_size] = currents
                 k += chunk_size
                 continue
             end = k + chunk_size                       # redo this chunk one step at a time
         else:
             end = k + 1
         while k < end:
-            x = rate_t[k].clone(memory_format=torch.contiguous_format)   # standard strides (compiled steps)
-            r, pde, ca, cs, g, u = _one_step(step, (r, pde, ca, cs, g, u), x, c, consts, rhs, state0,
+            r, pde, ca, cs, g, u = _one_step(step, (r, pde, ca, cs, g, u), rate_t[k], c, consts, rhs, state0,
                                              dt_s, substeps, max_pde_change, max_substeps, h_exp, n_exp)
             out[k + 1] = -k_pa * u
             k += 1
+    out = out.reshape((T,) + tuple(lead))
     return out.movedim(0, time_dim)
 
 

@@ -6,6 +6,7 @@ import torch
 
 import retinatorch as rt
 from retinatorch.datasets import zernike as zdata
+from retinatorch.optics.wavefront_optics import convolve_psf
 
 WL = rt.wavelengths_nm(400, 700, 30)           # 11 bands keep construction fast
 PIX = 1.0 / 60
@@ -34,6 +35,27 @@ class TestForward:
         out = o(rad)
         torch.testing.assert_close(out.sum(dim=(-2, -1)), torch.full((1, WL.numel()), o.irradiance_factor(),
                                                                      dtype=torch.float64), rtol=1e-10, atol=0)
+
+    @pytest.mark.parametrize("size,k", [((20, 27), 9), ((12, 10), 31)])
+    def test_convolution_equals_direct_linear_convolution(self, size, k):
+        # Reference: a direct (non-FFT) linear convolution with the image extended by its band mean
+        # (ISETBio's padding), computed by scipy; the FFT grid is only H + K//2 long, so any wrap-around
+        # would show. Includes a kernel larger than the image. Round-off tolerance.
+        from scipy.signal import convolve2d
+
+        g = torch.Generator().manual_seed(11)
+        h, w = size
+        img = torch.rand(2, 3, h, w, dtype=torch.float64, generator=g)
+        psf = torch.rand(3, k, k, dtype=torch.float64, generator=g)
+        psf = psf / psf.sum(dim=(-2, -1), keepdim=True)
+        out = convolve_psf(img, psf)
+        half = k // 2
+        for b in range(2):
+            for band in range(3):
+                mu = float(img[b, band].mean())
+                padded = torch.nn.functional.pad(img[b, band] - mu, (half, half, half, half)).numpy()
+                ref = convolve2d(padded, psf[band].numpy(), mode="same")[half:half + h, half:half + w] + mu
+                np.testing.assert_allclose(out[b, band].numpy(), ref, rtol=0, atol=1e-12)
 
     def test_point_source_image_is_the_psf(self):
         o = rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=PIX, padding="zero", lens_density=0.0)
