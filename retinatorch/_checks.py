@@ -1,6 +1,7 @@
 """Argument checks shared by every layer: each error names the argument, the expectation and the value."""
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import torch
@@ -27,8 +28,19 @@ def check_tensor(x, name: str) -> torch.Tensor:
     return x
 
 
+def _extremes(x: torch.Tensor):
+    """(min, max) as floats in one pass (NaN if any NaN), or None for an empty tensor."""
+    if x.numel() == 0:
+        return None
+    lo, hi = torch.aminmax(x.detach())
+    return float(lo), float(hi)
+
+
 def check_finite(x: torch.Tensor, name: str) -> torch.Tensor:
-    if not bool(torch.isfinite(x).all()):
+    if not x.is_floating_point() or x.numel() == 0:
+        return x
+    lo, hi = _extremes(x)
+    if not (math.isfinite(lo) and math.isfinite(hi)):           # one pass; NaN and ±inf show in the extremes
         n_nan = int(torch.isnan(x).sum())
         n_inf = int(torch.isinf(x).sum())
         raise ValueError(f"{name} must be finite, got {n_nan} NaN and {n_inf} infinite values")
@@ -44,15 +56,15 @@ def check_ndim(x: torch.Tensor, name: str, ndim: int | Sequence[int], layout: st
 
 
 def check_nonnegative(x: torch.Tensor, name: str) -> torch.Tensor:
-    if bool((x < 0).any()):
+    if x.numel() and float(x.detach().min()) < 0:
         raise ValueError(f"{name} must be >= 0, got minimum {float(x.min()):.6g}")
     return x
 
 
 def check_range(x: torch.Tensor, name: str, lo: float, hi: float) -> torch.Tensor:
-    if x.numel() and (bool((x < lo).any()) or bool((x > hi).any())):
-        raise ValueError(f"{name} must lie in [{lo}, {hi}], got values in "
-                         f"[{float(x.min()):.6g}, {float(x.max()):.6g}]")
+    ext = _extremes(x)
+    if ext is not None and not (ext[0] >= lo and ext[1] <= hi):
+        raise ValueError(f"{name} must lie in [{lo}, {hi}], got values in [{ext[0]:.6g}, {ext[1]:.6g}]")
     return x
 
 

@@ -111,6 +111,33 @@ class FrontEnd(nn.Module):
         self.display, self.optics, self.sampler, self.photocurrent = display, optics, sampler, photocurrent
         self.image_size = next(iter(sizes.values()), None)
         self.tolerance = None if tolerance is None else _checks.check_positive_scalar(tolerance, "tolerance")
+        # The effective kernels' OTFs depend only on the stages' buffers: with nothing learnable they are made
+        # once here (as the optics precomputes its OTF) and used while the same stage objects are in place.
+        self.register_buffer("_kernel_otf", None, persistent=False)
+        self.register_buffer("_kernel_sums", None, persistent=False)
+        self._kernel_key = None
+        if self.image_size is not None and not self._has_trainable_parameters():
+            with torch.no_grad():
+                otf, sums = self._kernel_spectra(torch.float64, *self.image_size)
+            self._kernel_otf = torch.view_as_real(otf)        # real (..., 2): Module.to(dtype) casts it
+            self._kernel_sums = sums
+            self._kernel_key = self._stage_key()
+
+    def _stage_key(self):
+        return (id(self.display), id(self.optics), id(self.sampler))
+
+    def _has_trainable_parameters(self) -> bool:
+        return any(p.requires_grad for p in self.parameters())
+
+    def _kernel_spectra(self, dtype, h: int, w: int):
+        """``rfft2`` of the centred, padded effective kernels ``(3R, P, F1, F2)`` and their sums ``(3R, P)``."""
+        kern = self.effective_kernels(dtype)                                             # (3, R, P, K, K)
+        c, r, p, k, _ = kern.shape
+        half = k // 2
+        hp, wp = _padded_size(h, k), _padded_size(w, k)
+        kp = nn.functional.pad(kern.reshape(c * r, p, k, k), (0, wp - k, 0, hp - k))
+        otf = torch.fft.rfft2(torch.roll(kp, shifts=(-half, -half), dims=(-2, -1)))
+        return otf, kern.reshape(c * r, p, -1).sum(-1)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -216,10 +243,14 @@ class FrontEnd(nn.Module):
         lin = self.display.linear_intensities(rgb)                                       # (B, P, H, W)
         scale = self._image_scale(lin)
         b, p, h, w = lin.shape
-        kern = self.effective_kernels(lin.dtype)                                         # (3, R, P, K, K)
-        c, r, _, k, _ = kern.shape
-        half = k // 2
-        hp, wp = _padded_size(h, k), _padded_size(w, k)
+        c, r = 3, self.sampler.qe_rank
+        if (self._kernel_otf is not None and self._kernel_key == self._stage_key() and (h, w) == self.image_size
+                and not self._has_trainable_parameters()):
+            otf = torch.view_as_complex(self._kernel_otf.to(lin.dtype).contiguous())
+            sums = self._kernel_sums.to(lin.dtype)
+        else:
+            otf, sums = self._kernel_spectra(lin.dtype, h, w)                            # (3R, P, F1, F2)
+        hp, wp = _padded_size(h, self.optics.psf_size_px), _padded_size(w, self.optics.psf_size_px)
         if self.optics.padding == "mean":
             mu = lin.mean(dim=(-2, -1), keepdim=True)                                    # (B, P, 1, 1)
             x = lin - mu
@@ -227,8 +258,6 @@ class FrontEnd(nn.Module):
             mu = None
             x = lin
         x = nn.functional.pad(x, (0, wp - w, 0, hp - h))
-        kp = nn.functional.pad(kern.reshape(c * r, p, k, k), (0, wp - k, 0, hp - k))
-        otf = torch.fft.rfft2(torch.roll(kp, shifts=(-half, -half), dims=(-2, -1)))      # (3R, P, F1, F2)
         xf = torch.fft.rfft2(x)                                                          # (B, P, F1, F2)
         spec = xf[:, :1] * otf[None, :, 0]             # Σ_k over the few primaries: broadcast multiply-adds
         for kk in range(1, p):                         # (an einsum here was 8x slower on CPU)
@@ -236,7 +265,7 @@ class FrontEnd(nn.Module):
         y = torch.fft.irfft2(spec, s=(hp, wp))[..., :h, :w]                              # (B, 3R, H, W)
         const = self.ambient_term(lin.dtype).reshape(1, c * r, 1, 1)
         if mu is not None:
-            const = const + torch.einsum("bp,op->bo", mu[..., 0, 0], kern.reshape(c * r, p, -1).sum(-1))[..., None, None]
+            const = const + torch.einsum("bp,op->bo", mu[..., 0, 0], sums)[..., None, None]
         y = y + const
         if scale is not None:
             y = y * scale.reshape(-1, 1, 1, 1)

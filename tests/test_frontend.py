@@ -28,6 +28,27 @@ class TestLowRankPath:
         a, b = fe(rgb), fe.forward_spectral(rgb)
         assert float(((a - b).abs() / b.abs()).max()) < 1e-10
 
+    def test_precomputed_kernel_spectra_follow_the_stages(self):
+        # the effective kernels' OTFs are made at construction; swapping a stage (as benchmarks/frontend.py does
+        # with the reference optics) or making a parameter learnable must bypass them: the low-rank path then
+        # still equals the spectral path of the new configuration
+        fe = rt.FrontEnd.human(image_size=40, field_of_view_deg=0.6)
+        assert fe._kernel_otf is not None
+        rgb = torch.rand(2, 3, 40, 40, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+        before = fe(rgb)
+        fe.optics = rt.WavefrontOptics(wavelengths_nm=fe.display.wavelengths_nm, pixel_size_deg=0.6 / 40,
+                                       defocus_diopters=1.5, image_size=(40, 40), allow_negative_radiance=True)
+        a, b = fe(rgb), fe.forward_spectral(rgb)
+        assert float(((a - b).abs() / b.abs()).max()) < 1e-10
+        assert float(((a - before).abs() / before.abs()).max()) > 1e-3
+        learn = rt.FrontEnd.human(image_size=40, field_of_view_deg=0.6)
+        learn.optics = rt.WavefrontOptics(wavelengths_nm=fe.display.wavelengths_nm, pixel_size_deg=0.6 / 40,
+                                          learnable=("defocus_diopters",), allow_negative_radiance=True)
+        with torch.no_grad():
+            learn.optics.defocus_diopters.fill_(0.3)
+            a, b = learn(rgb), learn.forward_spectral(rgb)
+        assert float(((a - b).abs() / b.abs()).max()) < 1e-10
+
     def test_natural_display_xyz_scale(self, fe):
         # uniform sRGB white at 100 cd/m² on the natural display: excitations equal the analytic integral
         rgb = torch.ones(1, 3, 48, 48, dtype=torch.float64)

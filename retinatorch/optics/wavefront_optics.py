@@ -364,6 +364,29 @@ class WavefrontOptics(nn.Module):
                               defocus_diopters=self.defocus_diopters.to(dtype),
                               stiles_crawford_rho_per_mm2=self.stiles_crawford_rho, normalize=normalize)
 
+    #: fine-grid complex samples per block of wavelengths (bounds the memory of a PSF computation: a 301-λ,
+    #: 1215² plan would otherwise hold several 7 GB arrays at once)
+    _FINE_BLOCK_ELEMENTS = 1 << 25
+
+    def _blocked_pixel_psf(self, z: torch.Tensor, defocus, aperture=None) -> torch.Tensor:
+        """Pixel-grid PSFs ``(B, L, K, K)`` for ``(B, J)`` coefficients, computed a block of wavelengths at a
+        time (each block's fine PSFs are integrated to pixels before the next is made)."""
+        full = self._sampling()
+        L = full.wavelengths_nm.numel()
+        step = max(1, self._FINE_BLOCK_ELEMENTS // max(1, z.shape[0] * self._num_samples ** 2))
+        blocks = []
+        for start in range(0, L, step):
+            sl = slice(start, min(L, start + step))
+            sampling = full if (start == 0 and sl.stop == L) else type(full)(
+                full.num_samples, full.index[sl], full.valid[sl], full.basis[sl], full.r2_mm2[sl], full.dx_mm[sl],
+                full.wavelengths_nm[sl])
+            fine = psf_from_pupil(z, sampling, measured_wavelength_nm=self.measured_wavelength_nm,
+                                  measured_pupil_diameter_mm=self.measured_pupil_diameter_mm, lca=self.lca,
+                                  defocus_diopters=defocus, stiles_crawford_rho_per_mm2=self.stiles_crawford_rho,
+                                  aperture_diameter_mm=aperture, normalize=False)
+            blocks.append(self._pixel_psf(fine))
+        return blocks[0] if len(blocks) == 1 else torch.cat(blocks, dim=1)
+
     def psf_for(self, zernike_um: torch.Tensor, *, defocus_diopters=None, pupil_diameter_mm=None,
                 dtype=torch.float64) -> torch.Tensor:
         """Pixel-grid PSFs ``(B, L, K, K)`` for other eyes ``(B, J)`` on this layer's sampling plan (pupil,
@@ -390,14 +413,11 @@ class WavefrontOptics(nn.Module):
             if bool((aperture > self.pupil_diameter_mm * (1 + 1e-12)).any()):
                 raise ValueError(f"pupil_diameter_mm must be <= this layer's pupil ({self.pupil_diameter_mm:g} mm), "
                                  f"got max {float(aperture.max()):g}")
-        fine = psf_from_pupil(z, self._sampling(), measured_wavelength_nm=self.measured_wavelength_nm,
-                              measured_pupil_diameter_mm=self.measured_pupil_diameter_mm, lca=self.lca,
-                              defocus_diopters=d, stiles_crawford_rho_per_mm2=self.stiles_crawford_rho,
-                              aperture_diameter_mm=aperture, normalize=False)
-        return self._pixel_psf(fine)
+        return self._blocked_pixel_psf(z, d, aperture)
 
     def _compute_psf(self, dtype) -> torch.Tensor:
-        psf = self._pixel_psf(self._fine_psf(dtype, normalize=False))
+        z = self.zernike_um.to(dtype)
+        psf = self._blocked_pixel_psf(z if z.ndim == 2 else z[None], self.defocus_diopters.to(dtype))
         return psf if self._batched_eye else psf[0]
 
     def _pixel_psf(self, fine: torch.Tensor) -> torch.Tensor:

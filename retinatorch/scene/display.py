@@ -227,8 +227,10 @@ def check_digital_image(rgb, n_primaries: int, name: str = "rgb") -> torch.Tenso
     if rgb.shape[1] != n_primaries:
         raise ValueError(f"{name} must have {n_primaries} channels (one per display primary), "
                          f"got shape {tuple(rgb.shape)}")
-    _checks.check_finite(rgb, name)
-    _checks.check_range(rgb.detach(), name, 0.0, 1.0)
+    ext = _checks._extremes(rgb)
+    if ext is not None and not (ext[0] >= 0.0 and ext[1] <= 1.0):       # one pass for NaN, inf and range
+        _checks.check_finite(rgb, name)
+        _checks.check_range(rgb.detach(), name, 0.0, 1.0)
     return rgb
 
 

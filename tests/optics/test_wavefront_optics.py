@@ -57,6 +57,15 @@ class TestForward:
                 ref = convolve2d(padded, psf[band].numpy(), mode="same")[half:half + h, half:half + w] + mu
                 np.testing.assert_allclose(out[b, band].numpy(), ref, rtol=0, atol=1e-12)
 
+    def test_psf_in_wavelength_blocks_equals_one_block(self, human):
+        # memory bound: computing the fine PSFs a few wavelengths at a time must not change them
+        whole = human.psf()
+        human._FINE_BLOCK_ELEMENTS = 3 * human.num_fine_samples ** 2      # 3 wavelengths per block
+        try:
+            torch.testing.assert_close(human._compute_psf(torch.float64), whole, rtol=0, atol=1e-15)
+        finally:
+            del human._FINE_BLOCK_ELEMENTS
+
     def test_point_source_image_is_the_psf(self):
         o = rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=PIX, padding="zero", lens_density=0.0)
         k = o.psf_size_px

@@ -215,6 +215,20 @@ class TestNumerics:
         compiled = rt.PhotocurrentODE(compile=True)(rate, dt_s=1e-3)
         torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
 
+    def test_compiled_equals_eager_batched_with_gradients(self):
+        # B > 1 (rates reshaped to one (T, B·N) matrix) and autograd (currents not written in place):
+        # same currents and same input gradients as eager mode, up to float64 round-off
+        rate = torch.full((2, 20, 3), 1e3, dtype=torch.float64)
+        rate[1, 5:] = 1e5
+        results = []
+        for compiled in (False, True):
+            x = rate.clone().requires_grad_(True)
+            out = rt.PhotocurrentODE(compile=compiled)(x, dt_s=1e-3)
+            out.sum().backward()
+            results.append((out.detach(), x.grad))
+        torch.testing.assert_close(results[1][0], results[0][0], rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(results[1][1], results[0][1], rtol=1e-8, atol=1e-12)
+
 
 class TestBadInput:
     @pytest.mark.parametrize("rate,match", [
