@@ -36,11 +36,15 @@ def _extremes(x: torch.Tensor):
     return float(lo), float(hi)
 
 
+def _all_finite(x: torch.Tensor) -> bool:
+    if x.is_floating_point():                       # one pass: NaN and ±inf show in the extremes
+        ext = _extremes(x)
+        return ext is None or (math.isfinite(ext[0]) and math.isfinite(ext[1]))
+    return bool(torch.isfinite(x).all())
+
+
 def check_finite(x: torch.Tensor, name: str) -> torch.Tensor:
-    if not x.is_floating_point() or x.numel() == 0:
-        return x
-    lo, hi = _extremes(x)
-    if not (math.isfinite(lo) and math.isfinite(hi)):           # one pass; NaN and ±inf show in the extremes
+    if not _all_finite(x):
         n_nan = int(torch.isnan(x).sum())
         n_inf = int(torch.isinf(x).sum())
         raise ValueError(f"{name} must be finite, got {n_nan} NaN and {n_inf} infinite values")
@@ -59,6 +63,19 @@ def check_nonnegative(x: torch.Tensor, name: str) -> torch.Tensor:
     if x.numel() and float(x.detach().min()) < 0:
         raise ValueError(f"{name} must be >= 0, got minimum {float(x.min()):.6g}")
     return x
+
+
+def check_finite_within(x: torch.Tensor, name: str, lo: float, hi: float | None = None) -> torch.Tensor:
+    """Finite and in ``[lo, hi]`` (``hi=None``: ``>= lo``), checked in one pass over a float tensor; the
+    detailed messages of :func:`check_finite` / :func:`check_range` when it fails."""
+    ext = _extremes(x)
+    if ext is None or (math.isfinite(ext[0]) and math.isfinite(ext[1]) and ext[0] >= lo
+                       and (hi is None or ext[1] <= hi)):
+        return x
+    check_finite(x, name)
+    if hi is not None:
+        return check_range(x, name, lo, hi)
+    raise ValueError(f"{name} must be >= {lo:g}, got minimum {ext[0]:.6g}")
 
 
 def check_range(x: torch.Tensor, name: str, lo: float, hi: float) -> torch.Tensor:

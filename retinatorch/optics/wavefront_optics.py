@@ -75,14 +75,9 @@ LEARNABLE = ("zernike_um", "defocus_diopters", "lens_density")
 def _fast_size(n: int) -> int:
     """Smallest m >= n whose prime factors are 2, 3, 5 (fast FFT sizes)."""
     m = max(1, int(n))
-    while True:
-        k = m
-        for p in (2, 3, 5):
-            while k % p == 0:
-                k //= p
-        if k == 1:
-            return m
+    while not _is_smooth(m, (2, 3, 5)):
         m += 1
+    return m
 
 
 def _padded_size(n: int, k: int) -> int:
@@ -355,14 +350,14 @@ class WavefrontOptics(nn.Module):
         return PupilSampling(self._num_samples, self.pupil_index, self.pupil_valid, self.pupil_basis,
                              self.pupil_r2_mm2, self.pupil_dx_mm, self.wavelengths_nm)
 
-    def _fine_psf(self, dtype, normalize: bool = True) -> torch.Tensor:
+    def _fine_psf(self, dtype) -> torch.Tensor:
         """``(B or 1, L, sK, sK)`` PSFs at the fine spacing, from the current parameters."""
         z = self.zernike_um.to(dtype)
         return psf_from_pupil(z if z.ndim == 2 else z[None], self._sampling(),
                               measured_wavelength_nm=self.measured_wavelength_nm,
                               measured_pupil_diameter_mm=self.measured_pupil_diameter_mm, lca=self.lca,
                               defocus_diopters=self.defocus_diopters.to(dtype),
-                              stiles_crawford_rho_per_mm2=self.stiles_crawford_rho, normalize=normalize)
+                              stiles_crawford_rho_per_mm2=self.stiles_crawford_rho)
 
     #: fine-grid complex samples per block of wavelengths (bounds the memory of a PSF computation: a 301-λ,
     #: 1215² plan would otherwise hold several 7 GB arrays at once)

@@ -56,12 +56,7 @@ def resolve_params(params) -> PhotocurrentParams:
 def check_rate(rate, name: str = "rate") -> torch.Tensor:
     _checks.check_tensor(rate, name)
     _checks.check_ndim(rate, name, 3, "(B, T, N)")
-    if rate.numel():
-        lo, hi = rate.detach().aminmax()                 # one pass; NaN propagates into both
-        if not (bool(torch.isfinite(lo)) and bool(torch.isfinite(hi))):
-            _checks.check_finite(rate, name)             # the detailed message
-        if float(lo) < 0:
-            _checks.check_nonnegative(rate.detach(), name)
+    _checks.check_finite_within(rate, name, 0.0)
     if rate.shape[1] < 1:
         raise ValueError(f"{name} must hold at least one time step, got shape {tuple(rate.shape)}")
     return rate
@@ -163,7 +158,7 @@ class PhotocurrentODE(nn.Module):
         # the exponential scheme carries a non-finite value forward to the last step (every update is a
         # combination of the previous state), so its last row is checked; other methods are checked whole
         checked = out[:, -1] if self.method == "exponential" else out
-        if checked.numel() and not all(bool(torch.isfinite(v)) for v in checked.detach().aminmax()):
+        if not _checks._all_finite(checked):
             raise ValueError(f"method {self.method!r} diverged (non-finite current) at dt_s={dt:g} for rates up to "
                              f"{float(rate.max()):.3g} R*/s: the model is stiff in bright light (explicit steps are "
                              "unstable above ~1e-4 s at 1e6 R*/s); use method='exponential' or a smaller step")

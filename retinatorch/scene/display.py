@@ -227,11 +227,7 @@ def check_digital_image(rgb, n_primaries: int, name: str = "rgb") -> torch.Tenso
     if rgb.shape[1] != n_primaries:
         raise ValueError(f"{name} must have {n_primaries} channels (one per display primary), "
                          f"got shape {tuple(rgb.shape)}")
-    ext = _checks._extremes(rgb)
-    if ext is not None and not (ext[0] >= 0.0 and ext[1] <= 1.0):       # one pass for NaN, inf and range
-        _checks.check_finite(rgb, name)
-        _checks.check_range(rgb.detach(), name, 0.0, 1.0)
-    return rgb
+    return _checks.check_finite_within(rgb, name, 0.0, 1.0)
 
 
 def display_to_spectral(rgb: torch.Tensor, spd_quanta: torch.Tensor, gamma: torch.Tensor,
