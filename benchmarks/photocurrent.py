@@ -2,8 +2,10 @@
 
 Workload: a step from darkness to each light level at t = 50 ms, 300 ms long. Error: max |I - I_ref| in
 percent of the dark current (86.15 pA) against scipy LSODA at rtol 1e-10 (restarted at each input step).
-Speed: 50,000 cones × 1 s at 1 kHz for the exponential method (eager and torch.compile); torchdiffeq
-methods on 1,000 cones × 0.3 s (they are far slower), extrapolated per cone-second.
+Speed: 50,000 cones × 1 s at 1 kHz for the exponential method: eager, the torch.compile d 8-step chunk
+(the path ``compile=True`` takes when a gradient is needed) and the C++ kernel (``compile=True`` for CPU
+inference); whole ``forward`` calls, input checks included. torchdiffeq methods on 1,000 cones × 0.3 s
+(they are far slower), extrapolated per cone-second.
 
 Run: ``.venv/bin/python benchmarks/photocurrent.py`` (a few minutes). The machine is noisy.
 """
@@ -15,6 +17,7 @@ import numpy as np
 import torch
 
 import retinatorch as rt
+from retinatorch.photocurrent.solvers import _chunk, _step, exponential_integrate
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "photocurrent"))
 from reference import reference_current  # noqa: E402
@@ -47,6 +50,7 @@ def main():
     refs = {lv: reference_current(rt.photocurrent.FOVEAL, trace(lv), 1e-3) for lv in LEVELS}
     configs = [
         ("exponential (adaptive substeps)", "exponential", 1e-3, {}),
+        ("exponential, C++ kernel (compile=True)", "exponential", 1e-3, {"compile": True}),
         ("exponential, fixed 1 step", "exponential", 1e-3, {"max_pde_change": None}),
         ("exponential, fixed 2 steps", "exponential", 1e-3, {"max_pde_change": None, "substeps": 2}),
         ("rk4", "rk4", 1e-3, {}),
@@ -76,25 +80,33 @@ def main():
             print(f"| {label} | {dt:g} | {str(dtype)[6:]} | " + " | ".join(cells) + " |")
 
     print("\n## Speed: exponential method, 50,000 cones × 1 s at 1 kHz (step to the level at 300 ms)")
-    print("| level R*/s | dtype | eager s | compiled s |")
-    print("|---|---|---|---|")
-    compiled = rt.PhotocurrentODE(params="foveal", compile=True)
+    print("| level R*/s | dtype | eager s | torch.compile chunk s | C++ kernel s |")
+    print("|---|---|---|---|---|")
+    native = rt.PhotocurrentODE(params="foveal", compile=True)
     eager = rt.PhotocurrentODE(params="foveal")
+    chunk, step = torch.compile(_chunk, dynamic=False), torch.compile(_step, dynamic=False)
+
+    def compiled_chunk(rate):
+        state0 = eager.rhs.steady_state(rate.new_zeros(1, 1)).expand(rate.shape[0], rate.shape[2], 5)
+        return exponential_integrate(eager.rhs, state0, rate, 1e-3, time_dim=1, chunk_fn=chunk, step_fn=step,
+                                     check_rates=True)
+
     for dtype in (torch.float32, torch.float64):
         warm = torch.zeros(1, 40, 50_000, dtype=dtype)       # compiles the 8-step chunk ...
         warm[:, 10:] = 1e7                                    # ... and the onset redo step
         with torch.no_grad():
-            compiled(warm, dt_s=1e-3)
+            compiled_chunk(warm)
         for lv in (0.0, 1e2, 1e4, 1e6, 1e7):
             rate = torch.zeros(1, 1000, 50_000, dtype=dtype)
             rate[:, 300:] = lv
             times = []
-            for ode in (eager, compiled):
+            for fn in (lambda x: eager(x, dt_s=1e-3, initial="dark"), compiled_chunk,
+                       lambda x: native(x, dt_s=1e-3, initial="dark")):
                 t = time.perf_counter()
                 with torch.no_grad():
-                    ode(rate, dt_s=1e-3, initial="dark")
+                    fn(rate)
                 times.append(time.perf_counter() - t)
-            print(f"| {lv:.0e} | {str(dtype)[6:]} | {times[0]:.2f} | {times[1]:.2f} |")
+            print(f"| {lv:.0e} | {str(dtype)[6:]} | {times[0]:.2f} | {times[1]:.2f} | {times[2]:.2f} |")
 
     print("\n## Speed-up over torchdiffeq (1,000 cones × 0.3 s, float64, same workload), s per cone-second")
     print("| level R*/s | exponential s | err % | dopri5 rtol 1e-6 s | err % | rk4 dt 1e-4 s | err % |")

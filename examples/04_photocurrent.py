@@ -1,7 +1,8 @@
 """Cone photocurrents to steps and flashes on several backgrounds, foveal vs peripheral parameters.
 
 Writes ``outputs/04_photocurrent.png`` and prints the time each method takes for the same stimuli
-(the exponential default vs torchdiffeq's rk4 at a 0.1 ms step). Runs in a few seconds on a CPU.
+(the exponential default, eager and with ``compile=True`` on 10,000 cones, vs torchdiffeq's rk4 at a 0.2 ms
+step). Runs in a few seconds on a CPU (plus a one-off build of the C++ kernel, ~5 s).
 """
 from pathlib import Path
 import time
@@ -34,6 +35,17 @@ def main():
         results[params] = (ode(steps, dt_s=dt), ode(flashes, dt_s=dt))
         print(f"{params:10s}: exponential method, 2 x {len(backgrounds)} cones x 1.5 s: "
               f"{(time.perf_counter() - t0) * 1e3:.0f} ms")
+    # a population: 10,000 cones x 1 s, eager vs compile=True (the C++ kernel for inference; built once)
+    fast = rt.PhotocurrentODE(params="foveal", compile=True)
+    population = torch.logspace(1, 6, 10_000, dtype=torch.float64).repeat(1, 1000, 1)
+    population[:, 300:] *= 3.0
+    with torch.no_grad():
+        timed = []
+        for layer in (rt.PhotocurrentODE(params="foveal"), fast):
+            t0 = time.perf_counter()
+            timed.append((layer(population, dt_s=dt), time.perf_counter() - t0))
+    print(f"10,000 cones x 1 s: eager {timed[0][1] * 1e3:.0f} ms, compile=True {timed[1][1] * 1e3:.0f} ms; "
+          f"max difference {float((timed[0][0] - timed[1][0]).abs().max()):.1e} pA")
     x = steps[:, :400, :1]                          # the first 400 ms of the step on 1e2 R*/s
     t0 = time.perf_counter()
     ref = rt.PhotocurrentODE(params="foveal", method="rk4")(x.repeat_interleave(5, dim=1), dt_s=dt / 5)

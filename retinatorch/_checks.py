@@ -43,6 +43,13 @@ def _all_finite(x: torch.Tensor) -> bool:
     return bool(torch.isfinite(x).all())
 
 
+def _all_finite_within(x: torch.Tensor, lo: float, hi: float | None = None) -> bool:
+    """Whether a float tensor is finite and in ``[lo, hi]`` (``hi=None``: ``>= lo``), in one pass."""
+    ext = _extremes(x)
+    return ext is None or (math.isfinite(ext[0]) and math.isfinite(ext[1]) and ext[0] >= lo
+                           and (hi is None or ext[1] <= hi))
+
+
 def check_finite(x: torch.Tensor, name: str) -> torch.Tensor:
     if not _all_finite(x):
         n_nan = int(torch.isnan(x).sum())
@@ -68,10 +75,9 @@ def check_nonnegative(x: torch.Tensor, name: str) -> torch.Tensor:
 def check_finite_within(x: torch.Tensor, name: str, lo: float, hi: float | None = None) -> torch.Tensor:
     """Finite and in ``[lo, hi]`` (``hi=None``: ``>= lo``), checked in one pass over a float tensor; the
     detailed messages of :func:`check_finite` / :func:`check_range` when it fails."""
-    ext = _extremes(x)
-    if ext is None or (math.isfinite(ext[0]) and math.isfinite(ext[1]) and ext[0] >= lo
-                       and (hi is None or ext[1] <= hi)):
+    if _all_finite_within(x, lo, hi):
         return x
+    ext = _extremes(x)
     check_finite(x, name)
     if hi is not None:
         return check_range(x, name, lo, hi)

@@ -136,8 +136,6 @@ class BiophysicalRHS(nn.Module):
         p = {name: self.p(name, torch.empty((), dtype=torch.float64)) for name in PARAM_NAMES}
         x = like.detach().to(torch.float64)
         q, s_max = self.derived(x)
-        r_ss = p["gain"] * x / p["sigma"]
-        p_ss = (r_ss + p["eta"]) / p["phi"]
 
         def resid(ca, pde, qq, smax, pp):
             g = (pp["beta"] * ca * (1 + ca / pp["c_dark"]) / (qq * pp["k"])).clamp(min=0) ** (1 / pp["h"])
@@ -145,7 +143,10 @@ class BiophysicalRHS(nn.Module):
 
         with torch.no_grad():
             pd = {k: float(v.detach()) for k, v in p.items()}
-            qd, sd, pde_d = float(q.detach()), float(s_max.detach()), p_ss.detach()
+            # the bisection runs once per distinct rate (a dark or uniform start is one value)
+            xu, inverse = torch.unique(x.reshape(-1), return_inverse=True)
+            qd, sd = float(q.detach()), float(s_max.detach())
+            pde_d = (pd["gain"] * xu / pd["sigma"] + pd["eta"]) / pd["phi"]
             h_exp, n_exp = pd["h"], pd["n"]
 
             def positive(ca):
@@ -154,15 +155,15 @@ class BiophysicalRHS(nn.Module):
                 return _int_pow(syn, h_exp) > _int_pow(pde_d, h_exp) * (
                     pd["beta"] * ca * (1 + ca / pd["c_dark"]) / (qd * pd["k"]))
 
-            lo = torch.zeros_like(x)
-            hi = torch.full_like(x, pd["c_dark"])
+            lo = torch.zeros_like(xu)
+            hi = torch.full_like(xu, pd["c_dark"])
             hi = torch.where(positive(hi), hi * 1e3, hi)
             for _ in range(64):                         # [0, 1e3 c_dark] halved 64 times: below float64 resolution
                 mid = 0.5 * (lo + hi)
                 pos = positive(mid)
                 lo = torch.where(pos, mid, lo)
                 hi = torch.where(pos, hi, mid)
-            ca0 = 0.5 * (lo + hi)
+            ca0 = (0.5 * (lo + hi))[inverse].reshape(x.shape)
             pd = {k: v.detach() for k, v in p.items()}
         # one Newton step from the converged root carries the implicit-function-theorem gradient
         xg = like.to(torch.float64)

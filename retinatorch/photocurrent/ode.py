@@ -8,10 +8,12 @@ point), ``"dark"`` starts in darkness, or pass a state tensor ``(B, N, 5)``.
 Methods: ``"exponential"`` (default; exact for the linear stages, a second-order exponential scheme for the rest,
 stable at any light level at dt = 1 ms, see :mod:`retinatorch.photocurrent.solvers`), or any
 torchdiffeq method (``"dopri5"``, ``"rk4"``, ``"euler"``, ...) with ``rtol``/``atol``; ``adjoint=True``
-uses ``torchdiffeq.odeint_adjoint`` (torchdiffeq methods only). ``compile=True`` runs the exponential
-steps through ``torch.compile``, 8 steps per call (fused kernels; several times faster on this CPU
-after a one-off compilation of about a minute; it falls back to eager mode, with a warning, where
-compilation fails).
+uses ``torchdiffeq.odeint_adjoint`` (torchdiffeq methods only). ``compile=True`` builds native code for the
+exponential method: for CPU inference (no gradient, float32/float64, one substep) a C++ kernel
+(:mod:`retinatorch.photocurrent.native`, compiled once per machine in a few seconds and cached), which also
+checks the rates' values inside its loop; otherwise (gradients, GPU) the steps go through
+``torch.compile``, 8 steps per call. Each falls back, with a warning, to the next (kernel → torch.compile →
+eager) where it cannot be built.
 ``noise=True`` adds Angueyra & Rieke photocurrent noise (:mod:`retinatorch.photocurrent.noise`).
 """
 from __future__ import annotations
@@ -24,6 +26,7 @@ from torch import nn
 
 from .. import _checks
 from .biophys import PRESETS, BiophysicalRHS, PhotocurrentParams
+from .native import load_exponential_kernel
 from .noise import photocurrent_noise
 from .solvers import TORCHDIFFEQ_METHODS, _chunk, _step, exponential_integrate, torchdiffeq_integrate
 
@@ -53,10 +56,12 @@ def resolve_params(params) -> PhotocurrentParams:
     raise ValueError(f"params must be 'foveal', 'peripheral' or a PhotocurrentParams, got {params!r}")
 
 
-def check_rate(rate, name: str = "rate") -> torch.Tensor:
+def check_rate(rate, name: str = "rate", *, values: bool = True) -> torch.Tensor:
+    """A (B, T, N) float tensor; with ``values`` also finite and non-negative (one pass)."""
     _checks.check_tensor(rate, name)
     _checks.check_ndim(rate, name, 3, "(B, T, N)")
-    _checks.check_finite_within(rate, name, 0.0)
+    if values:
+        _checks.check_finite_within(rate, name, 0.0)
     if rate.shape[1] < 1:
         raise ValueError(f"{name} must hold at least one time step, got shape {tuple(rate.shape)}")
     return rate
@@ -74,7 +79,8 @@ class PhotocurrentODE(nn.Module):
         substeps: exponential-method substeps per input step (accuracy/speed trade).
         max_pde_change: redo a step with more substeps where the PDE activity changes by more than this
             (relative) within it, as at the onset of bright steps; None: fixed substeps.
-        compile: run the exponential step through ``torch.compile``.
+        compile: native code for the exponential method: the C++ kernel for CPU inference, ``torch.compile``
+            for gradients and other devices (module docstring); same currents as eager mode (tested).
         noise: add photocurrent noise (needs a ``generator`` for reproducibility).
 
     Shape:
@@ -110,6 +116,8 @@ class PhotocurrentODE(nn.Module):
         compiled = compile and method == "exponential"
         self._compiled_chunk = torch.compile(_chunk, dynamic=False) if compiled else None
         self._compiled_step = torch.compile(_step, dynamic=False) if compiled else None   # onset redo steps
+        # CPU inference: the C++ kernel (built here, once per machine); None where it cannot be built
+        self._native = load_exponential_kernel(self.params.h, self.params.n) if compiled else None
 
     def steady_state(self, rate) -> tuple:
         """Fixed point for constant ``rate`` (any shape): ``(state (..., 5), current (...))``."""
@@ -128,13 +136,19 @@ class PhotocurrentODE(nn.Module):
 
     def forward(self, rate: torch.Tensor, *, dt_s: float, initial="steady",
                 generator: torch.Generator | None = None) -> torch.Tensor:
-        check_rate(rate)
+        # with the native kernel, the rates' values are checked inside its loop (one pass over the input fewer)
+        native = self._native is not None and self.method == "exponential"
+        check_rate(rate, values=not native)
+        if native:
+            _checks.check_finite_within(rate[:, 0], "rate", 0.0)    # the first step sets the initial state
         dt = _checks.check_positive_scalar(dt_s, "dt_s")
         b, T, n = rate.shape
         if isinstance(initial, str):
             _checks.check_choice(initial, "initial", ("steady", "dark"))
-            start = rate[:, 0] if initial == "steady" else torch.zeros_like(rate[:, 0])
-            state0 = self.rhs.steady_state(start)
+            if initial == "steady":
+                state0 = self.rhs.steady_state(rate[:, 0])
+            else:                               # one dark state, shared by every cone
+                state0 = self.rhs.steady_state(rate.new_zeros(1, 1)).expand(b, n, 5)
         else:
             state0 = _checks.check_tensor(initial, "initial")
             if tuple(state0.shape) != (b, n, 5):
@@ -147,11 +161,14 @@ class PhotocurrentODE(nn.Module):
             if self._compiled_chunk is not None:
                 try:
                     out = exponential_integrate(self.rhs, state0, rate, dt, chunk_fn=self._compiled_chunk,
-                                                step_fn=self._compiled_step, time_dim=1, **kw)
+                                                step_fn=self._compiled_step, time_dim=1, native=self._native,
+                                                check_rates=native, **kw)
+                except ValueError:
+                    raise
                 except Exception as e:  # compilation needs a C++ toolchain; eager mode gives the same result
                     warnings.warn(f"torch.compile failed ({type(e).__name__}: {e}); running eagerly")
             if out is None:
-                out = exponential_integrate(self.rhs, state0, rate, dt, time_dim=1, **kw)
+                out = exponential_integrate(self.rhs, state0, rate, dt, time_dim=1, check_rates=native, **kw)
         else:
             out = torchdiffeq_integrate(self.rhs, state0, rate.transpose(1, 2), dt, method=self.method,
                                         rtol=self.rtol, atol=self.atol, adjoint=self.adjoint).transpose(1, 2)

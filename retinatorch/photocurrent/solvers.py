@@ -32,6 +32,7 @@ import math
 
 import torch
 
+from .. import _checks
 from .biophys import BiophysicalRHS, _int_pow as _ipow
 
 __all__ = ["exponential_integrate", "torchdiffeq_integrate", "TORCHDIFFEQ_METHODS"]
@@ -142,7 +143,7 @@ def _constants(rhs: BiophysicalRHS, like: torch.Tensor, h: float) -> torch.Tenso
 def exponential_integrate(rhs: BiophysicalRHS, state0: torch.Tensor, rate: torch.Tensor, dt_s: float,
                           substeps: int = 1, step_fn=None, max_pde_change: float | None = 0.1,
                           max_substeps: int = 16, time_dim: int = -1, chunk_fn=None,
-                          chunk_size: int = 8) -> torch.Tensor:
+                          chunk_size: int = 8, native=None, check_rates: bool = False) -> torch.Tensor:
     """Integrate piecewise-constant rates from ``state0 (..., 5)``; returns currents shaped like ``rate``.
 
     ``rate`` has time along ``time_dim`` (default last); ``out[k]`` along that axis is the current at
@@ -153,7 +154,12 @@ def exponential_integrate(rhs: BiophysicalRHS, state0: torch.Tensor, rate: torch
     the check (fixed ``substeps``). Pass rates with time as a leading axis of contiguous slices (as
     ``(B, T, N)`` with ``time_dim=1``) to avoid any transposition. ``chunk_fn`` (a compiled
     :func:`_chunk`) advances ``chunk_size`` steps per call where one substep suffices; a chunk whose PDE
-    change exceeds the threshold is redone step by step.
+    change exceeds the threshold is redone step by step. ``native`` (a
+    :class:`~retinatorch.photocurrent.native.ExponentialKernel`) runs the whole integration in C++ where it
+    applies: no gradient needed, CPU, float32/float64, one substep (it decides the substeps of the check per
+    cone; see :mod:`retinatorch.photocurrent.native`). ``check_rates``: the rates have not been checked to be
+    finite and non-negative; check them (inside the kernel's loop on the native path, which saves a pass
+    over the input, else before integrating) and raise a ValueError naming the offending values.
     """
     step = step_fn or _step
     consts = {substeps: _constants(rhs, state0, dt_s / substeps)}
@@ -176,12 +182,23 @@ def exponential_integrate(rhs: BiophysicalRHS, state0: torch.Tensor, rate: torch
     k = 0
     in_place = not (torch.is_grad_enabled() and (rate.requires_grad or state0.requires_grad or
                                                  any(p.requires_grad for p in rhs.parameters())))
+    if (native is not None and in_place and substeps == 1 and u.dtype == rate_t.dtype
+            and native.supports(rate_t)):
+        m = 1 if max_pde_change is None else max(1, int(max_substeps))
+        table = torch.stack([c] + [_constants(rhs, state0, dt_s / j) for j in range(2, m + 1)]).contiguous()
+        state = torch.stack([r, pde, ca, cs, g, u])
+        invalid = native.integrate(state, rate_t, out, table, max_pde_change)
+        if check_rates and (invalid or (T and not _checks._all_finite_within(rate_t[-1], 0.0))):
+            _checks.check_finite_within(rate, "rate", 0.0)     # raises, naming the offending values
+        return out.reshape((T,) + tuple(lead)).movedim(0, time_dim)
+    if check_rates:
+        _checks.check_finite_within(rate, "rate", 0.0)
     while k < T - 1:
         if chunk_fn is not None and substeps == 1 and k + chunk_size <= T - 1:
             target = out[k + 1:k + 1 + chunk_size] if in_place else None
             *state, currents, worst = chunk_fn(r, pde, ca, cs, g, u, rate_t[k:k + chunk_size], c, h_exp, n_exp,
                                                max_pde_change, target)
-            if max_pde_change is None or float(worst.amax()) <= 0:
+            if max_pde_change is None or float(worst.detach().amax()) <= 0:
                 r, pde, ca, cs, g, u = state
                 if not in_place:
                     out[k + 1:k + 1 + chunk_size] = currents
@@ -205,8 +222,9 @@ def _one_step(step, start, x, c, consts, rhs, state0, dt_s, substeps, max_pde_ch
     change = None
     for _ in range(substeps):
         *state, change = step(*state, x, c, h_exp, n_exp)
-    if max_pde_change is not None and float(change) > max_pde_change:
-        m = min(max_substeps, substeps * int(math.ceil(float(change) / max_pde_change)))
+    change = None if change is None else float(change.detach())
+    if max_pde_change is not None and change > max_pde_change:
+        m = min(max_substeps, substeps * int(math.ceil(change / max_pde_change)))
         if m not in consts:
             consts[m] = _constants(rhs, state0, dt_s / m)
         state = start
