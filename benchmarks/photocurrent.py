@@ -7,7 +7,8 @@ Speed: 50,000 cones × 1 s at 1 kHz for the exponential method: eager, the torch
 inference); whole ``forward`` calls, input checks included. torchdiffeq methods on 1,000 cones × 0.3 s
 (they are far slower), extrapolated per cone-second.
 
-Run: ``.venv/bin/python benchmarks/photocurrent.py`` (a few minutes). The machine is noisy.
+Run: ``.venv/bin/python benchmarks/photocurrent.py`` (about ten minutes; ``--speed-only``: the speed table
+alone, about two). The machine is noisy: compare the columns of one run.
 """
 import sys
 import time
@@ -45,8 +46,10 @@ def run(method, x, dt, dtype, n=1, **kw):
     return out, time.perf_counter() - t, ok
 
 
-def main():
+def main(speed_only=False):
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
+    if speed_only:
+        return speed()
     refs = {lv: reference_current(rt.photocurrent.FOVEAL, trace(lv), 1e-3) for lv in LEVELS}
     configs = [
         ("exponential (adaptive substeps)", "exponential", 1e-3, {}),
@@ -79,6 +82,11 @@ def main():
                 cells.append(f"{err:.3f}")
             print(f"| {label} | {dt:g} | {str(dtype)[6:]} | " + " | ".join(cells) + " |")
 
+    speed()
+    tradeoff(refs)
+
+
+def speed():
     print("\n## Speed: exponential method, 50,000 cones × 1 s at 1 kHz (step to the level at 300 ms)")
     print("| level R*/s | dtype | eager s | torch.compile chunk s | C++ kernel s |")
     print("|---|---|---|---|---|")
@@ -104,10 +112,13 @@ def main():
                        lambda x: native(x, dt_s=1e-3, initial="dark")):
                 t = time.perf_counter()
                 with torch.no_grad():
-                    fn(rate)
+                    out = fn(rate)          # kept until timed: freeing 400 MB is not part of the call
                 times.append(time.perf_counter() - t)
+                del out
             print(f"| {lv:.0e} | {str(dtype)[6:]} | {times[0]:.2f} | {times[1]:.2f} | {times[2]:.2f} |")
 
+
+def tradeoff(refs):
     print("\n## Speed-up over torchdiffeq (1,000 cones × 0.3 s, float64, same workload), s per cone-second")
     print("| level R*/s | exponential s | err % | dopri5 rtol 1e-6 s | err % | rk4 dt 1e-4 s | err % |")
     print("|---|---|---|---|---|---|---|")
@@ -125,4 +136,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    main(speed_only="--speed-only" in sys.argv)

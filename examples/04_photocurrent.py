@@ -30,11 +30,12 @@ def main():
     t_ms = torch.arange(steps.shape[1]) * dt * 1e3
     results = {}
     for params in ("foveal", "peripheral"):
-        ode = rt.PhotocurrentODE(params=params)
-        t0 = time.perf_counter()
-        results[params] = (ode(steps, dt_s=dt), ode(flashes, dt_s=dt))
-        print(f"{params:10s}: exponential method, 2 x {len(backgrounds)} cones x 1.5 s: "
-              f"{(time.perf_counter() - t0) * 1e3:.0f} ms")
+        for compiled in (False, True):
+            ode = rt.PhotocurrentODE(params=params, compile=compiled)
+            t0 = time.perf_counter()
+            results[params] = (ode(steps, dt_s=dt), ode(flashes, dt_s=dt))
+            print(f"{params:10s}: exponential method{' (compile=True)' if compiled else ''}, 2 x "
+                  f"{len(backgrounds)} cones x 1.5 s: {(time.perf_counter() - t0) * 1e3:.0f} ms")
     # a population: 10,000 cones x 1 s, eager vs compile=True (the C++ kernel for inference; built once)
     fast = rt.PhotocurrentODE(params="foveal", compile=True)
     population = torch.logspace(1, 6, 10_000, dtype=torch.float64).repeat(1, 1000, 1)

@@ -112,32 +112,43 @@ def _chunk(r, pde, ca, cs, g, u, xs, c, h_exp: float, n_exp: float, max_change: 
     return r, pde, ca, cs, g, u, currents, worst
 
 
-def _constants(rhs: BiophysicalRHS, like: torch.Tensor, h: float) -> torch.Tensor:
-    """The step constants as a float64 tensor (differentiable in learned parameters except the decay rates)."""
+def _constants(rhs: BiophysicalRHS, like: torch.Tensor, h) -> torch.Tensor:
+    """The step constants as a float64 tensor ``(20,)`` for a step ``h``, or ``(M, 20)`` for a sequence of
+    steps (differentiable in learned parameters except the decay rates; plain floats when nothing is
+    learned, so a table of substep constants costs microseconds)."""
     for x in ("sigma", "phi", "beta", "beta_slow", "h", "n"):
         if isinstance(getattr(rhs, x), torch.nn.Parameter):
             raise ValueError("the exponential method precomputes decay factors from sigma, phi, beta and "
                              "beta_slow and fixes the exponents h and n: learn those with a torchdiffeq method")
     f64 = torch.empty((), dtype=torch.float64, device=like.device)
-    val = lambda name: rhs.p(name, f64)  # noqa: E731
+    learned = any(p.requires_grad for p in rhs.parameters())
+    scalar = (lambda t: t) if learned else float  # noqa: E731
+    val = lambda name: scalar(rhs.p(name, f64))  # noqa: E731
     sigma, phi, beta, beta_slow = (float(getattr(rhs, x)) for x in ("sigma", "phi", "beta", "beta_slow"))
-    q, s_max = rhs.derived(f64)
-    es, ef, cross, omf, ci = _linear_pair_coefficients(sigma, phi, h)
-    gos, eta = val("gain") / sigma, val("eta")
-    # R(h) = R es + x G/σ (1 - es);  P(h) = P_inf (1 - ef) + P ef + (R - R_inf) cross;
-    # ∫P = P_inf (h - omf) + P omf + (R - R_inf) ci,  R_inf = x G/σ, P_inf = (R_inf + η)/φ
-    # (every coefficient below is >= 0: (1-ef)/φ >= cross and (h-omf)/φ >= ci)
-    eb, eb_h, ebs = math.exp(-beta * h), math.exp(-beta * h / 2), math.exp(-beta_slow * h)
-    qkb = q * val("k") / beta
-    values = {
-        "r_es": es, "r_x": gos * (1 - es), "p_ef": ef, "p_r": cross, "p_x": gos * ((1 - ef) / phi - cross),
-        "p_0": eta * (1 - ef) / phi, "i_p": omf, "i_r": ci, "i_x": gos * ((h - omf) / phi - ci),
-        "i_0": eta * (h - omf) / phi, "s_max_h": s_max * h, "inv_kgc": 1 / val("k_gc"), "inv_cd": 1 / val("c_dark"),
-        "ca_e_h": eb_h, "ca_u_h": qkb * (1 - eb_h), "ca_e": eb, "ca_u": qkb * (1 - eb) / 2, "cs_e": ebs,
-        "cs_1me": 1 - ebs, "k": val("k"),
-    }
-    return torch.stack([torch.as_tensor(values[name], dtype=torch.float64, device=like.device)
-                        for name in _CONSTANTS])
+    q, s_max = (scalar(v) for v in rhs.derived(f64))
+    gos, eta, k, inv_kgc, inv_cd = val("gain") / sigma, val("eta"), val("k"), 1 / val("k_gc"), 1 / val("c_dark")
+    qkb = q * k / beta
+    rows = []
+    for step in ([h] if isinstance(h, (int, float)) else list(h)):
+        es, ef, cross, omf, ci = _linear_pair_coefficients(sigma, phi, step)
+        # R(h) = R es + x G/σ (1 - es);  P(h) = P_inf (1 - ef) + P ef + (R - R_inf) cross;
+        # ∫P = P_inf (h - omf) + P omf + (R - R_inf) ci,  R_inf = x G/σ, P_inf = (R_inf + η)/φ
+        # (every coefficient below is >= 0: (1-ef)/φ >= cross and (h-omf)/φ >= ci)
+        eb, eb_h, ebs = math.exp(-beta * step), math.exp(-beta * step / 2), math.exp(-beta_slow * step)
+        values = {
+            "r_es": es, "r_x": gos * (1 - es), "p_ef": ef, "p_r": cross, "p_x": gos * ((1 - ef) / phi - cross),
+            "p_0": eta * (1 - ef) / phi, "i_p": omf, "i_r": ci, "i_x": gos * ((step - omf) / phi - ci),
+            "i_0": eta * (step - omf) / phi, "s_max_h": s_max * step, "inv_kgc": inv_kgc, "inv_cd": inv_cd,
+            "ca_e_h": eb_h, "ca_u_h": qkb * (1 - eb_h), "ca_e": eb, "ca_u": qkb * (1 - eb) / 2, "cs_e": ebs,
+            "cs_1me": 1 - ebs, "k": k,
+        }
+        rows.append([values[name] for name in _CONSTANTS])
+    if learned:
+        table = torch.stack([torch.stack([torch.as_tensor(v, dtype=torch.float64, device=like.device)
+                                          for v in row]) for row in rows])
+    else:
+        table = torch.tensor(rows, dtype=torch.float64, device=like.device)
+    return table[0] if isinstance(h, (int, float)) else table
 
 
 def exponential_integrate(rhs: BiophysicalRHS, state0: torch.Tensor, rate: torch.Tensor, dt_s: float,
@@ -185,7 +196,7 @@ def exponential_integrate(rhs: BiophysicalRHS, state0: torch.Tensor, rate: torch
     if (native is not None and in_place and substeps == 1 and u.dtype == rate_t.dtype
             and native.supports(rate_t)):
         m = 1 if max_pde_change is None else max(1, int(max_substeps))
-        table = torch.stack([c] + [_constants(rhs, state0, dt_s / j) for j in range(2, m + 1)]).contiguous()
+        table = _constants(rhs, state0, [dt_s / j for j in range(1, m + 1)]).contiguous()
         state = torch.stack([r, pde, ca, cs, g, u])
         invalid = native.integrate(state, rate_t, out, table, max_pde_change)
         if check_rates and (invalid or (T and not _checks._all_finite_within(rate_t[-1], 0.0))):
