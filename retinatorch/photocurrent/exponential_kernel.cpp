@@ -45,77 +45,60 @@ inline T ipow(T x) {
   }
 }
 
+// The constants of exp for one type: the largest argument with a normal result, the round-to-nearest
+// shifter 1.5·2^(mantissa bits), ln 2 split in a part exact in n·ln2_hi and the rest, the mantissa width, the
+// exponent bias.
 template <typename T>
-struct Bits;
+struct ExpTraits;
 template <>
-struct Bits<double> {
+struct ExpTraits<double> {
   using U = uint64_t;
+  static constexpr double limit = 708.0, shifter = 0x1.8p52, log2e = 1.4426950408889634;
+  static constexpr double ln2_hi = 0x1.62e42fefa3800p-1, ln2_lo = 0x1.ef35793c76730p-45;
+  static constexpr int mantissa = 52, bias = 1023;
+  // e^r = sum r^i / i!, i = 0..13 (|r| <= ln2/2: error < 2e-16), by Estrin's scheme (short dependency chains)
+  static double poly(double r) {
+    const double r2 = r * r, r4 = r2 * r2, r8 = r4 * r4;
+    const double e03 = (1.0 + r) + r2 * (0.5 + r * (1.0 / 6.0));
+    const double e47 = (1.0 / 24.0 + r * (1.0 / 120.0)) + r2 * (1.0 / 720.0 + r * (1.0 / 5040.0));
+    const double e811 = (1.0 / 40320.0 + r * (1.0 / 362880.0)) + r2 * (1.0 / 3628800.0 + r * (1.0 / 39916800.0));
+    const double e1213 = 1.0 / 479001600.0 + r * (1.0 / 6227020800.0);
+    return (e03 + r4 * e47) + r8 * (e811 + r4 * e1213);
+  }
 };
 template <>
-struct Bits<float> {
+struct ExpTraits<float> {
   using U = uint32_t;
+  static constexpr float limit = 87.0f, shifter = 0x1.8p23f, log2e = 1.44269504f;
+  static constexpr float ln2_hi = 0.693145751953125f, ln2_lo = 1.428606765330187e-06f;
+  static constexpr int mantissa = 23, bias = 127;
+  // i = 0..7 (error < 6e-9)
+  static float poly(float r) {
+    const float r2 = r * r, r4 = r2 * r2;
+    const float e03 = (1.0f + r) + r2 * (0.5f + r * (1.0f / 6.0f));
+    const float e47 = (1.0f / 24.0f + r * (1.0f / 120.0f)) + r2 * (1.0f / 720.0f + r * (1.0f / 5040.0f));
+    return e03 + r4 * e47;
+  }
 };
 
-// exp(-z) for z >= 0 (NaN propagates). Range reduction z = n ln2 - r with the round-to-nearest shifter trick,
-// e^r by Taylor series, 2^n built in the exponent bits; arguments whose result is below the smallest normal
-// number return 0 (the true value is < 1e-307 in double, < 2e-38 in float).
+// exp(-z) for z >= 0 (NaN propagates). Range reduction -z = n ln2 + r with the shifter trick (t's low
+// mantissa bits hold n), e^r by the polynomial, 2^n built in the exponent bits; arguments whose result is
+// below the smallest normal number return 0 (the true value is < 1e-307 in double, < 2e-38 in float).
 template <typename T>
-inline T exp_neg(T z);
-
-template <>
-inline double exp_neg<double>(double z) {
-  const double x = z > 708.0 ? -708.0 : -z;
-  const double shifter = 0x1.8p52;
-  const double t = x * 1.4426950408889634 + shifter;
-  const double n = t - shifter;
-  double r = x - n * 0x1.62e42fefa3800p-1;
-  r = r - n * 0x1.ef35793c76730p-45;
-  // e^r = sum r^i / i!, i = 0..13, by Estrin's scheme (short dependency chains: the loop is latency-bound)
-  const double r2 = r * r;
-  const double r4 = r2 * r2;
-  const double r8 = r4 * r4;
-  const double e01 = 1.0 + r;
-  const double e23 = 0.5 + r * (1.0 / 6.0);
-  const double e45 = 1.0 / 24.0 + r * (1.0 / 120.0);
-  const double e67 = 1.0 / 720.0 + r * (1.0 / 5040.0);
-  const double e89 = 1.0 / 40320.0 + r * (1.0 / 362880.0);
-  const double e1011 = 1.0 / 3628800.0 + r * (1.0 / 39916800.0);
-  const double e1213 = 1.0 / 479001600.0 + r * (1.0 / 6227020800.0);
-  const double e03 = e01 + r2 * e23;
-  const double e47 = e45 + r2 * e67;
-  const double e811 = e89 + r2 * e1011;
-  const double e07 = e03 + r4 * e47;
-  const double e813 = e811 + r4 * e1213;
-  const double p = e07 + r8 * e813;
-  uint64_t tb;
+inline T exp_neg(T z) {
+  using E = ExpTraits<T>;
+  using U = typename E::U;
+  const T x = z > E::limit ? -E::limit : -z;
+  const T t = x * E::log2e + E::shifter;
+  const T n = t - E::shifter;
+  const T r = (x - n * E::ln2_hi) - n * E::ln2_lo;
+  U tb;
   std::memcpy(&tb, &t, sizeof tb);
-  const uint64_t sb = (tb << 52) + (uint64_t(1023) << 52);
-  double scale;
+  const U sb = (tb << E::mantissa) + (U(E::bias) << E::mantissa);
+  T scale;
   std::memcpy(&scale, &sb, sizeof scale);
-  const double y = p * scale;
-  return z > 708.0 ? 0.0 : y;
-}
-
-template <>
-inline float exp_neg<float>(float z) {
-  const float x = z > 87.0f ? -87.0f : -z;
-  const float shifter = 0x1.8p23f;
-  const float t = x * 1.44269504f + shifter;
-  const float n = t - shifter;
-  float r = x - n * 0.693145751953125f;
-  r = r - n * 1.428606765330187e-06f;
-  const float r2 = r * r;
-  const float r4 = r2 * r2;
-  const float e03 = (1.0f + r) + r2 * (0.5f + r * (1.0f / 6.0f));
-  const float e47 = (1.0f / 24.0f + r * (1.0f / 120.0f)) + r2 * (1.0f / 720.0f + r * (1.0f / 5040.0f));
-  const float p = e03 + r4 * e47;
-  uint32_t tb;
-  std::memcpy(&tb, &t, sizeof tb);
-  const uint32_t sb = (tb << 23) + (uint32_t(127) << 23);
-  float scale;
-  std::memcpy(&scale, &sb, sizeof scale);
-  const float y = p * scale;
-  return z > 87.0f ? 0.0f : y;
+  const T y = E::poly(r) * scale;
+  return z > E::limit ? T(0) : y;
 }
 
 template <typename T>
