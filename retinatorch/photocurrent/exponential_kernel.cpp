@@ -142,14 +142,13 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate
                double max_change) {
   alignas(64) T a[6][BLOCK];
   alignas(64) T b[6][BLOCK];
-  alignas(64) T excess[BLOCK];
   alignas(64) T w[6][BLOCK];  // the cones redone with one substep count, gathered
   alignas(64) T gx[BLOCK];
   int64_t redo_cone[BLOCK], redo_m[BLOCK], group[BLOCK];
   const Consts<T> c1(consts);
   const T neg_k = -c1.k;
   const bool check = max_change > 0;
-  const T mc = T(max_change);
+  const T mc1 = T(1) + T(max_change);
   const T max_rate = std::numeric_limits<T>::max();
   int64_t invalid = 0;
   for (int64_t c0 = c_begin; c0 < c_end; c0 += BLOCK) {
@@ -179,14 +178,12 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate
           T rn, pn, can, csn, gn, un;
           advance<T>(c1, xs[j], r0[j], pold, ca0[j], cs0[j], g0[j], u0[j], rn, pn, can, csn, gn, un);
           r1[j] = rn, p1[j] = pn, ca1[j] = can, cs1[j] = csn, g1[j] = gn, u1[j] = un;
-          // the torch path's division-free test: |dP| - max_change min(P_new, P) > 0
-          const T d = pn > pold ? pn - pold : pold - pn;
-          const T lo = pn < pold ? pn : pold;
-          const T e = d - mc * lo;
-          excess[j] = e;
+          // the torch path's test |dP| > max_change min(P_new, P), division-free: one of P_new - (1 + mc) P
+          // and P - (1 + mc) P_new is positive exactly when it holds
+          const T e1 = pn - mc1 * pold, e2 = pold - mc1 * pn;
+          flagged += (e1 > e2 ? e1 : e2) > T(0) ? 1 : 0;
           o[j] = neg_k * un;
         }
-        for (int64_t j = 0; j < nb; ++j) flagged += excess[j] > T(0) ? 1 : 0;
       } else {
         for (int64_t j = 0; j < nb; ++j) {
           T rn, pn, can, csn, gn, un;
@@ -202,8 +199,8 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate
         // with m substeps each, the cones of one m gathered into contiguous arrays (a vectorised loop)
         int64_t n_redo = 0;
         for (int64_t j = 0; j < nb; ++j) {
-          if (!(excess[j] > T(0))) continue;
           const T pn = nxt[1][j], pold = cur[1][j];
+          if (!(pn - mc1 * pold > T(0) || pold - mc1 * pn > T(0))) continue;
           const T lo = pn < pold ? pn : pold;
           const double change = double(pn > pold ? pn - pold : pold - pn) / double(lo);
           const double want = std::ceil(change / max_change);
