@@ -4,11 +4,12 @@ The step is the one of :func:`retinatorch.photocurrent.solvers._advance` (the sa
 PDE-change check); what differs is the loop: each call takes a block of 256 cones through every time step
 with the state in L1-sized arrays, so no intermediate goes to memory (the ``torch.compile`` d chunk stores
 and reloads about fifteen full-length intermediates every 8 steps). On the 2-core CPU this project is
-measured on it is about 1.6–2× faster than the compiled chunk in float64 and float32
-(``benchmarks/photocurrent.py``). Differences from the torch path: a cone whose PDE activity changes too fast
-within a step has that step redone with its own substep count (the torch path redoes the step of every cone
-with the largest count), so each cone's result is independent of the others; exp is a polynomial (< 2 ulp);
-results agree with the torch path to ~1e-13 of the dark current in float64 (tested).
+measured on, whole ``forward`` calls on 50,000 cones × 1 s take 1.2–1.5× less time than with the compiled
+chunk and 4–8× less than eager, float32 and float64 (``benchmarks/photocurrent.py --speed-only``).
+Differences from the torch path: a cone whose PDE activity changes too fast within a step has that step
+redone with its own substep count (the torch path redoes the step of every cone with the largest count), so
+each cone's result is independent of the others; exp is a polynomial (< 2 ulp). Results agree with the torch
+path to within 1e-9 pA in float64 (measured 4e-13 pA; tested).
 
 It serves inference only (no autograd: a gradient runs the torch path) on CPU tensors in float32 or float64
 with one substep per input step and integer Hill exponents. The source (``exponential_kernel.cpp``, no
