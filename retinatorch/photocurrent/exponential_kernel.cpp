@@ -4,7 +4,7 @@
 // through ctypes on the tensors' memory. The update per cone and step is the same as _advance (see its
 // docstring and the module docstring of solvers.py for the equations); what differs is only how the work is
 // laid out: each call advances a block of BLOCK cones through all time steps with the state held in L1-sized
-// arrays, so every intermediate stays in registers or L1 (the torch.compile'd chunk stores and reloads about
+// arrays (start and end of the step, swapped each step), so every intermediate stays in registers or L1 (the torch.compile'd chunk stores and reloads about
 // fifteen full-length intermediates per 8 steps). The inner loop over cones is branch-free and vectorised by
 // the compiler; exp is computed by a Cody-Waite reduction and a Taylor polynomial of degree 13 (double,
 // < 2 ulp on the range used) or 7 (float, < 2 ulp), since libm's exp does not vectorise without -ffast-math.
@@ -30,7 +30,7 @@
 
 namespace {
 
-constexpr int64_t BLOCK = 256;  // cones per block: 12 state arrays of 256 doubles = 24 KiB (L1 is 32 KiB)
+constexpr int64_t BLOCK = 256;  // cones per block: 2 x 6 state arrays of 256 doubles = 24 KiB (L1 is 32 KiB)
 constexpr int NCONST = 20;      // the layout of solvers._CONSTANTS
 
 template <typename T, int E>
@@ -138,8 +138,8 @@ inline void advance(const Consts<T>& c, T x, T r, T p, T ca, T cs, T g, T u, T& 
 // Returns the number of rates read that are negative, NaN or infinite (the step carries them forward).
 template <typename T>
 int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate, int64_t rate_stride, T* out,
-               int64_t out_stride, T* state, int64_t state_stride, const double* consts, int64_t max_m,
-               double max_change) {
+                  int64_t out_stride, T* state, int64_t state_stride, const double* consts, int64_t max_m,
+                  double max_change) {
   alignas(64) T a[6][BLOCK];
   alignas(64) T b[6][BLOCK];
   alignas(64) T w[6][BLOCK];  // the cones redone with one substep count, gathered
@@ -147,8 +147,7 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate
   int64_t redo_cone[BLOCK], redo_m[BLOCK], group[BLOCK];
   const Consts<T> c1(consts);
   const T neg_k = -c1.k;
-  const bool check = max_change > 0;
-  const T mc1 = T(1) + T(max_change);
+  const T mc1 = max_change > 0 ? T(1) + T(max_change) : std::numeric_limits<T>::infinity();
   const T max_rate = std::numeric_limits<T>::max();
   int64_t invalid = 0;
   for (int64_t c0 = c_begin; c0 < c_end; c0 += BLOCK) {
@@ -172,25 +171,16 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate
       T* __restrict__ g1 = nxt[4];
       T* __restrict__ u1 = nxt[5];
       int64_t flagged = 0;
-      if (check) {
-        for (int64_t j = 0; j < nb; ++j) {
-          const T pold = p0[j];
-          T rn, pn, can, csn, gn, un;
-          advance<T>(c1, xs[j], r0[j], pold, ca0[j], cs0[j], g0[j], u0[j], rn, pn, can, csn, gn, un);
-          r1[j] = rn, p1[j] = pn, ca1[j] = can, cs1[j] = csn, g1[j] = gn, u1[j] = un;
-          // the torch path's test |dP| > max_change min(P_new, P), division-free: one of P_new - (1 + mc) P
-          // and P - (1 + mc) P_new is positive exactly when it holds
-          const T e1 = pn - mc1 * pold, e2 = pold - mc1 * pn;
-          flagged += (e1 > e2 ? e1 : e2) > T(0) ? 1 : 0;
-          o[j] = neg_k * un;
-        }
-      } else {
-        for (int64_t j = 0; j < nb; ++j) {
-          T rn, pn, can, csn, gn, un;
-          advance<T>(c1, xs[j], r0[j], p0[j], ca0[j], cs0[j], g0[j], u0[j], rn, pn, can, csn, gn, un);
-          r1[j] = rn, p1[j] = pn, ca1[j] = can, cs1[j] = csn, g1[j] = gn, u1[j] = un;
-          o[j] = neg_k * un;
-        }
+      for (int64_t j = 0; j < nb; ++j) {
+        const T pold = p0[j];
+        T rn, pn, can, csn, gn, un;
+        advance<T>(c1, xs[j], r0[j], pold, ca0[j], cs0[j], g0[j], u0[j], rn, pn, can, csn, gn, un);
+        r1[j] = rn, p1[j] = pn, ca1[j] = can, cs1[j] = csn, g1[j] = gn, u1[j] = un;
+        // the torch path's test |dP| > max_change min(P_new, P), division-free: one of P_new - (1 + mc) P
+        // and P - (1 + mc) P_new is positive exactly when it holds (never with the check off: mc1 = inf)
+        const T e1 = pn - mc1 * pold, e2 = pold - mc1 * pn;
+        flagged += (e1 > e2 ? e1 : e2) > T(0) ? 1 : 0;
+        o[j] = neg_k * un;
       }
       // rates that are negative, NaN or infinite (the caller then raises; the loop above is branch-free)
       for (int64_t j = 0; j < nb; ++j) invalid += (xs[j] >= T(0) && xs[j] <= max_rate) ? 0 : 1;
@@ -251,17 +241,17 @@ extern "C" {
 int retinatorch_kernel_version() { return 2; }
 
 int64_t retinatorch_exponential_f64(int64_t c_begin, int64_t c_end, int64_t n_steps, const double* rate,
-                                 int64_t rate_stride, double* out, int64_t out_stride, double* state,
-                                 int64_t state_stride, const double* consts, int64_t max_m, double max_change) {
-  return integrate<double>(c_begin, c_end, n_steps, rate, rate_stride, out, out_stride, state, state_stride, consts, max_m,
-                    max_change);
+                                    int64_t rate_stride, double* out, int64_t out_stride, double* state,
+                                    int64_t state_stride, const double* consts, int64_t max_m, double max_change) {
+  return integrate<double>(c_begin, c_end, n_steps, rate, rate_stride, out, out_stride, state, state_stride,
+                           consts, max_m, max_change);
 }
 
 int64_t retinatorch_exponential_f32(int64_t c_begin, int64_t c_end, int64_t n_steps, const float* rate,
-                                 int64_t rate_stride, float* out, int64_t out_stride, float* state,
-                                 int64_t state_stride, const double* consts, int64_t max_m, double max_change) {
-  return integrate<float>(c_begin, c_end, n_steps, rate, rate_stride, out, out_stride, state, state_stride, consts, max_m,
-                   max_change);
+                                    int64_t rate_stride, float* out, int64_t out_stride, float* state,
+                                    int64_t state_stride, const double* consts, int64_t max_m, double max_change) {
+  return integrate<float>(c_begin, c_end, n_steps, rate, rate_stride, out, out_stride, state, state_stride,
+                          consts, max_m, max_change);
 }
 
 }  // extern "C"

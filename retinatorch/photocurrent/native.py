@@ -184,15 +184,14 @@ def load_exponential_kernel(h_exp: float, n_exp: float, *, warn: bool = True) ->
     folders = (kernel_cache_dir(), Path(tempfile.gettempdir()) / f"retinatorch-{user}")
     for folder in folders:
         target = folder / name
-        if not target.exists():
-            try:
-                folder.mkdir(parents=True, exist_ok=True)
-            except OSError:
-                continue
-            if not os.access(folder, os.W_OK):
-                continue
         try:
             if not target.exists():
+                try:
+                    folder.mkdir(parents=True, exist_ok=True)
+                except OSError:
+                    continue
+                if not os.access(folder, os.W_OK):
+                    continue
                 _build(compiler, flags, target)
             return ExponentialKernel(target)
         except (OSError, RuntimeError, subprocess.SubprocessError) as e:

@@ -137,7 +137,7 @@ class PhotocurrentODE(nn.Module):
     def forward(self, rate: torch.Tensor, *, dt_s: float, initial="steady",
                 generator: torch.Generator | None = None) -> torch.Tensor:
         # with the native kernel, the rates' values are checked inside its loop (one pass over the input fewer)
-        native = self._native is not None and self.method == "exponential"
+        native = self._native is not None          # set only for method="exponential" with compile=True
         check_rate(rate, values=not native)
         if native:
             _checks.check_finite_within(rate[:, 0], "rate", 0.0)    # the first step sets the initial state

@@ -59,6 +59,17 @@ class TestAgainstTorchPath:
         eager = rt.PhotocurrentODE(params="foveal")(rate, dt_s=1e-3, initial="dark")
         torch.testing.assert_close(ours, eager, rtol=0, atol=1e-9)
 
+    def test_without_the_substep_check(self):
+        # max_pde_change=None: one plain step per input step in both paths, onsets included (tolerance as
+        # test_plain_steps: the kernel's arithmetic alone)
+        rate = torch.zeros(1, 80, 30, dtype=torch.float64)
+        rate[:, 20:] = torch.logspace(2, 8, 30, dtype=torch.float64)
+        fixed = rt.PhotocurrentODE(params="foveal", compile=True, max_pde_change=None)
+        with torch.no_grad():
+            ours = fixed(rate, dt_s=1e-3, initial="dark")
+        eager = rt.PhotocurrentODE(params="foveal", max_pde_change=None)(rate, dt_s=1e-3, initial="dark")
+        torch.testing.assert_close(ours, eager, rtol=0, atol=1e-9)
+
     def test_compiled_chunk_path_agrees(self):
         # the torch.compile path (no kernel) and the kernel, on mixed cones with onsets: both within the
         # scheme's accuracy of each other (they redo onset steps differently: 0.5% of the dark current)
