@@ -1,13 +1,17 @@
 // The exponential step of retinatorch.photocurrent.solvers._advance as a plain C++ loop, for CPU inference.
 //
 // Built at first use by retinatorch/photocurrent/native.py (any C++17 compiler; no torch headers) and called
-// through ctypes on the tensors' memory. The update per cone and step is the same as _advance (see its
-// docstring and the module docstring of solvers.py for the equations); what differs is only how the work is
-// laid out: each call advances a block of BLOCK cones through all time steps with the state held in L1-sized
-// arrays (start and end of the step, swapped each step), so every intermediate stays in registers or L1 (the torch.compile'd chunk stores and reloads about
-// fifteen full-length intermediates per 8 steps). The inner loop over cones is branch-free and vectorised by
-// the compiler; exp is computed by a Cody-Waite reduction and a Taylor polynomial of degree 13 (double,
-// < 2 ulp on the range used) or 7 (float, < 2 ulp), since libm's exp does not vectorise without -ffast-math.
+// through ctypes on the tensors' memory. The update per cone and step is the one of _advance (see its
+// docstring and the module docstring of solvers.py for the equations); what differs is how the work is laid
+// out. Each call advances a block of BLOCK cones through all time steps with the state held in L1-sized
+// arrays (start and end of the step, swapped each step), so no intermediate goes to memory (the
+// torch.compile'd chunk stores and reloads about fifteen full-length intermediates per 8 steps). One step of
+// a block runs as four short branch-free loops that the compiler vectorises (the linear updates; e^{-z}; the
+// cGMP; the current and calcium): one loop holding the whole step per cone has a dependency chain of some
+// hundred cycles per vector, longer than the out-of-order window can overlap, and ran 1.4x slower on the
+// Zen 1 CPU the project is measured on. exp is computed by a Cody-Waite reduction and a near-minimax
+// polynomial of degree 11 (double) or 6 (float), within 2.2 ulp (measured on 2e7 arguments), since libm's exp does not vectorise without
+// -ffast-math. The state carries the current w = -k u (pA) in place of u.
 //
 // One substep per input step (other substep counts run on the torch path). Where a cone's PDE activity changes
 // by more than max_change (relative) within a step, that cone's step is redone from its start with
@@ -20,6 +24,7 @@
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <type_traits>
 
 #ifndef HILL_H
 #error "define HILL_H"
@@ -56,14 +61,17 @@ struct ExpTraits<double> {
   static constexpr double limit = 708.0, shifter = 0x1.8p52, log2e = 1.4426950408889634;
   static constexpr double ln2_hi = 0x1.62e42fefa3800p-1, ln2_lo = 0x1.ef35793c76730p-45;
   static constexpr int mantissa = 52, bias = 1023;
-  // e^r = sum r^i / i!, i = 0..13 (|r| <= ln2/2: error < 2e-16), by Estrin's scheme (short dependency chains)
+  // e^r ~ 1 + r + r^2 q(r) on |r| <= ln2/2, q of degree 9 fitted near-minimax (Chebyshev interpolation of
+  // (e^r - 1 - r)/r^2, 50 digits; relative error of the polynomial 1.6e-17 before rounding), by Estrin's
+  // scheme (short dependency chains)
   static double poly(double r) {
     const double r2 = r * r, r4 = r2 * r2, r8 = r4 * r4;
-    const double e03 = (1.0 + r) + r2 * (0.5 + r * (1.0 / 6.0));
-    const double e47 = (1.0 / 24.0 + r * (1.0 / 120.0)) + r2 * (1.0 / 720.0 + r * (1.0 / 5040.0));
-    const double e811 = (1.0 / 40320.0 + r * (1.0 / 362880.0)) + r2 * (1.0 / 3628800.0 + r * (1.0 / 39916800.0));
-    const double e1213 = 1.0 / 479001600.0 + r * (1.0 / 6227020800.0);
-    return (e03 + r4 * e47) + r8 * (e811 + r4 * e1213);
+    const double a = (1.0 + r) + r2 * (0.5000000000000001 + r * 0.16666666666666669);
+    const double b = (0.04166666666662413 + r * 0.008333333333330062) +
+                     r2 * (0.0013888888917213717 + r * 0.00019841269863053618);
+    const double c = (2.4801521295954376e-05 + r * 2.7557268459997064e-06) +
+                     r2 * (2.7620088445409746e-07 + r * 2.510038549551032e-08);
+    return (a + r4 * b) + r8 * c;
   }
 };
 template <>
@@ -72,12 +80,12 @@ struct ExpTraits<float> {
   static constexpr float limit = 87.0f, shifter = 0x1.8p23f, log2e = 1.44269504f;
   static constexpr float ln2_hi = 0.693145751953125f, ln2_lo = 1.428606765330187e-06f;
   static constexpr int mantissa = 23, bias = 127;
-  // i = 0..7 (error < 6e-9)
+  // degree 6 the same way (1.1e-8 before rounding; float's epsilon is 6e-8)
   static float poly(float r) {
     const float r2 = r * r, r4 = r2 * r2;
-    const float e03 = (1.0f + r) + r2 * (0.5f + r * (1.0f / 6.0f));
-    const float e47 = (1.0f / 24.0f + r * (1.0f / 120.0f)) + r2 * (1.0f / 720.0f + r * (1.0f / 5040.0f));
-    return e03 + r4 * e47;
+    const float a = (1.0f + r) + r2 * (0.5f + r * 0.16666576f);
+    const float b = (0.041666556f + r * 0.008363179f) + r2 * 0.0013926184f;
+    return a + r4 * b;
   }
 };
 
@@ -101,89 +109,139 @@ inline T exp_neg(T z) {
   return z > E::limit ? T(0) : y;
 }
 
+// The step constants of one substep count (solvers._CONSTANTS), in the kernel's form: the state carries the
+// current w = -k u (pA) instead of u = g^h/(1 + Ca_slow/c_dark), so the output needs no multiplication.
 template <typename T>
 struct Consts {
-  T r_es, r_x, p_ef, p_r, p_x, p_0, i_p, i_r, i_x, i_0, s_max_h, inv_kgc, inv_cd, ca_e_h, ca_u_h, ca_e, ca_u, cs_e,
-      cs_1me, k;
+  T r_es, r_x, p_ef, p_r, p_x, p_0, i_p, i_r, i_x, i_0, s_max_h, inv_kgc, ca_e_h, ca_e, cs_e, cs_1me;
+  T ca_w_h, ca_w;   // ca_u_h / -k, ca_u / -k: the calcium influx from w
+  T w_0, w_cs;      // w = g^h / (w_0 + Ca_slow w_cs): -1/k, -1/(k c_dark)
+  T neg_k;
+  T p_floor;        // the PDE activity in darkness, eta/phi = p_0 / (1 - p_ef)
   explicit Consts(const double* c)
       : r_es(T(c[0])), r_x(T(c[1])), p_ef(T(c[2])), p_r(T(c[3])), p_x(T(c[4])), p_0(T(c[5])), i_p(T(c[6])),
-        i_r(T(c[7])), i_x(T(c[8])), i_0(T(c[9])), s_max_h(T(c[10])), inv_kgc(T(c[11])), inv_cd(T(c[12])),
-        ca_e_h(T(c[13])), ca_u_h(T(c[14])), ca_e(T(c[15])), ca_u(T(c[16])), cs_e(T(c[17])), cs_1me(T(c[18])),
-        k(T(c[19])) {}
+        i_r(T(c[7])), i_x(T(c[8])), i_0(T(c[9])), s_max_h(T(c[10])), inv_kgc(T(c[11])), ca_e_h(T(c[13])),
+        ca_e(T(c[15])), cs_e(T(c[17])), cs_1me(T(c[18])), ca_w_h(T(-c[14] / c[19])), ca_w(T(-c[16] / c[19])),
+        w_0(T(-1.0 / c[19])), w_cs(T(-c[12] / c[19])), neg_k(T(-c[19])), p_floor(T(c[5] / (1.0 - c[2]))) {}
 };
 
-// One step of _advance for one cone: state (r, p, ca, cs, g, u) at the start, x the rate over the step.
+// An integer as wide as T: comparison masks accumulate in it without widening (the loop stays one vector width)
 template <typename T>
-inline void advance(const Consts<T>& c, T x, T r, T p, T ca, T cs, T g, T u, T& r1, T& p1, T& ca1, T& cs1, T& g1,
-                    T& u1) {
-  const T int_p = x * c.i_x + c.i_0 + p * c.i_p + r * c.i_r;
-  const T decay = exp_neg<T>(int_p);
-  // g1 = g e^{-z} + s_max h (1 - e^{-z}) / (z (1 + (C/k_Gc)^n)) with one division; below z = 1e-4 the
-  // quotient (1 - e^{-z})/z is 1 - z/2 (as the torch path). Both sides are computed (branch-free: vectorises).
-  const T num = int_p < T(1e-4) ? T(1) - T(0.5) * int_p : T(1) - decay;
-  const T zden = int_p < T(1e-4) ? T(1) : int_p;
-  const T ca_half = ca * c.ca_e_h + u * c.ca_u_h;
-  g1 = g * decay + c.s_max_h * num / (zden * (T(1) + ipow<T, HILL_N>(ca_half * c.inv_kgc)));
-  cs1 = cs * c.cs_e + ca_half * c.cs_1me;
-  u1 = ipow<T, HILL_H>(g1) / (T(1) + cs1 * c.inv_cd);
-  ca1 = ca * c.ca_e + (u + u1) * c.ca_u;
-  r1 = r * c.r_es + x * c.r_x;
-  p1 = x * c.p_x + c.p_0 + p * c.p_ef + r * c.p_r;
+using Mask = std::conditional_t<sizeof(T) == 8, int64_t, int32_t>;
+
+// One step of the cones [0, nb) of a block from cur to nxt (distinct arrays), x the rates over the step,
+// writing the currents to o. Sets flagged where some cone's PDE activity changed by more than max_change
+// (mc1 = 1 + max_change; never with mc1 = inf), negative where some rate is negative. SMALL_Z: the step's
+// integral z = ∫P dt may fall below 1e-4, where (1 - e^{-z})/z is taken as 1 - z/2 (as the torch path; both
+// sides are computed, branch-free); without it the quotient is computed directly.
+template <typename T, bool SMALL_Z>
+inline void step_block(const Consts<T>& c, int64_t nb, const T* __restrict__ xs, const T (*cur)[BLOCK],
+                       T (*nxt)[BLOCK], T* __restrict__ o, T mc1, Mask<T>& flagged, Mask<T>& negative) {
+  const T* __restrict__ r0 = cur[0];
+  const T* __restrict__ p0 = cur[1];
+  const T* __restrict__ ca0 = cur[2];
+  const T* __restrict__ cs0 = cur[3];
+  const T* __restrict__ g0 = cur[4];
+  const T* __restrict__ w0 = cur[5];
+  T* __restrict__ r1 = nxt[0];
+  T* __restrict__ p1 = nxt[1];
+  T* __restrict__ ca1 = nxt[2];
+  T* __restrict__ cs1 = nxt[3];
+  T* __restrict__ g1 = nxt[4];
+  T* __restrict__ w1 = nxt[5];
+  Mask<T> f = 0, neg = 0;
+  alignas(64) T zs[BLOCK], ds[BLOCK];
+  // the linear updates: opsin, PDE and its integral z over the step, ...
+  for (int64_t j = 0; j < nb; ++j) {
+    const T x = xs[j], r = r0[j], pold = p0[j];
+    zs[j] = x * c.i_x + c.i_0 + pold * c.i_p + r * c.i_r;
+    r1[j] = r * c.r_es + x * c.r_x;
+    const T pn = x * c.p_x + c.p_0 + pold * c.p_ef + r * c.p_r;
+    p1[j] = pn;
+    // the torch path's test |dP| > max_change min(P_new, P), division-free: one of P_new - (1 + mc) P
+    // and P - (1 + mc) P_new is positive exactly when it holds
+    const T e1 = pn - mc1 * pold, e2 = pold - mc1 * pn;
+    f |= -Mask<T>((e1 > e2 ? e1 : e2) > T(0));
+    neg |= -Mask<T>(x < T(0));
+  }
+  // ... e^{-z}, ...
+  for (int64_t j = 0; j < nb; ++j) ds[j] = exp_neg<T>(zs[j]);
+  // ... the cGMP: g1 = g e^{-z} + s_max h (1 - e^{-z}) / (z (1 + (C_1/2 / k_Gc)^n)), ...
+  for (int64_t j = 0; j < nb; ++j) {
+    const T z = zs[j], decay = ds[j];
+    T num, zden;
+    if constexpr (SMALL_Z) {
+      num = z < T(1e-4) ? T(1) - T(0.5) * z : T(1) - decay;
+      zden = z < T(1e-4) ? T(1) : z;
+    } else {
+      num = T(1) - decay;
+      zden = z;
+    }
+    const T ca_half = ca0[j] * c.ca_e_h + w0[j] * c.ca_w_h;
+    zs[j] = ca_half;  // z is no longer needed
+    g1[j] = g0[j] * decay + c.s_max_h * num / (zden * (T(1) + ipow<T, HILL_N>(ca_half * c.inv_kgc)));
+  }
+  // ... and the slow calcium, the current and the calcium
+  for (int64_t j = 0; j < nb; ++j) {
+    const T ca_half = zs[j], w = w0[j];
+    const T csn = cs0[j] * c.cs_e + ca_half * c.cs_1me;
+    const T wn = ipow<T, HILL_H>(g1[j]) / (c.w_0 + csn * c.w_cs);
+    cs1[j] = csn, w1[j] = wn;
+    ca1[j] = ca0[j] * c.ca_e + (w + wn) * c.ca_w;
+    o[j] = wn;
+  }
+  flagged |= f;
+  negative |= neg;
 }
 
 // Advances cones [c_begin, c_end) through steps 0 .. n_steps-1 of rate (row stride rate_stride), writing the
 // current after step k to out[(k + 1) * out_stride + cone]. state is (6, state_stride): r, p, ca, cs, g, u,
 // updated in place to the final state. consts holds NCONST values for each substep count m = 1 .. max_m at
 // consts + (m - 1) * NCONST (m = 1: the plain step). max_change <= 0 disables the PDE-change check.
-// Returns the number of rates read that are negative, NaN or infinite (the step carries them forward).
+// Returns non-zero where a rate read may be negative, NaN or infinite (0: all valid); the caller then checks
+// the rates. Negative rates are caught in the loop. NaN and infinity are caught by the final opsin state:
+// r1 = r e^{-σh} + x r_x is NaN or infinite whenever x or r is (r_x >= 0 and e^{-σh} > 0 are finite), so a
+// non-finite rate leaves the opsin state of its cone non-finite for good (so may a finite rate near the
+// largest number, overflowing r: the caller's check then finds nothing and the results stand).
 template <typename T>
 int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate, int64_t rate_stride, T* out,
                   int64_t out_stride, T* state, int64_t state_stride, const double* consts, int64_t max_m,
                   double max_change) {
   alignas(64) T a[6][BLOCK];
   alignas(64) T b[6][BLOCK];
-  alignas(64) T w[6][BLOCK];  // the cones redone with one substep count, gathered
-  alignas(64) T gx[BLOCK];
+  alignas(64) T w[6][BLOCK];   // the cones redone with one substep count, gathered: start and end of a
+  alignas(64) T w2[6][BLOCK];  // substep (swapped), their rates and currents
+  alignas(64) T gx[BLOCK], wo[BLOCK];
   int64_t redo_cone[BLOCK], redo_m[BLOCK], group[BLOCK];
   const Consts<T> c1(consts);
-  const T neg_k = -c1.k;
-  const T mc1 = max_change > 0 ? T(1) + T(max_change) : std::numeric_limits<T>::infinity();
-  const T max_rate = std::numeric_limits<T>::max();
-  int64_t invalid = 0;
+  const T mc1 = max_change > 0 ? T(1) + T(max_change) : std::numeric_limits<T>::infinity();  // no check: inf
+  const T inf = std::numeric_limits<T>::infinity(), max_state = std::numeric_limits<T>::max();
+  Mask<T> invalid = 0;
   for (int64_t c0 = c_begin; c0 < c_end; c0 += BLOCK) {
     const int64_t nb = (c_end - c0) < BLOCK ? (c_end - c0) : BLOCK;
     for (int s = 0; s < 6; ++s) std::memcpy(a[s], state + s * state_stride + c0, nb * sizeof(T));
+    // the state carries w = -k u
+    for (int64_t j = 0; j < nb; ++j) a[5][j] *= c1.neg_k;
+    // With x >= 0 and R >= 0, P never falls below min(P at the start, eta/phi), so z = ∫P dt over a plain step
+    // is at least i_0 + i_p P_min: where that is >= 2e-4 (twice the threshold: rounding margin), the
+    // small-z branch is never taken and is left out of the loop.
+    T p_min = c1.p_floor, r_min = T(0);
+    for (int64_t j = 0; j < nb; ++j) {
+      p_min = a[1][j] < p_min ? a[1][j] : p_min;
+      r_min = a[0][j] < r_min ? a[0][j] : r_min;
+    }
+    const bool small_z = !(r_min >= T(0) && c1.i_0 + c1.i_p * p_min >= T(2e-4));
     T (*cur)[BLOCK] = a;  // the state at the step's start
     T (*nxt)[BLOCK] = b;  // ... and at its end
     for (int64_t k = 0; k < n_steps; ++k) {
       const T* __restrict__ xs = rate + k * rate_stride + c0;
       T* __restrict__ o = out + (k + 1) * out_stride + c0;
-      const T* __restrict__ r0 = cur[0];
-      const T* __restrict__ p0 = cur[1];
-      const T* __restrict__ ca0 = cur[2];
-      const T* __restrict__ cs0 = cur[3];
-      const T* __restrict__ g0 = cur[4];
-      const T* __restrict__ u0 = cur[5];
-      T* __restrict__ r1 = nxt[0];
-      T* __restrict__ p1 = nxt[1];
-      T* __restrict__ ca1 = nxt[2];
-      T* __restrict__ cs1 = nxt[3];
-      T* __restrict__ g1 = nxt[4];
-      T* __restrict__ u1 = nxt[5];
-      int64_t flagged = 0;
-      for (int64_t j = 0; j < nb; ++j) {
-        const T pold = p0[j];
-        T rn, pn, can, csn, gn, un;
-        advance<T>(c1, xs[j], r0[j], pold, ca0[j], cs0[j], g0[j], u0[j], rn, pn, can, csn, gn, un);
-        r1[j] = rn, p1[j] = pn, ca1[j] = can, cs1[j] = csn, g1[j] = gn, u1[j] = un;
-        // the torch path's test |dP| > max_change min(P_new, P), division-free: one of P_new - (1 + mc) P
-        // and P - (1 + mc) P_new is positive exactly when it holds (never with the check off: mc1 = inf)
-        const T e1 = pn - mc1 * pold, e2 = pold - mc1 * pn;
-        flagged += (e1 > e2 ? e1 : e2) > T(0) ? 1 : 0;
-        o[j] = neg_k * un;
+      Mask<T> flagged = 0;
+      if (small_z) {
+        step_block<T, true>(c1, nb, xs, cur, nxt, o, mc1, flagged, invalid);
+      } else {
+        step_block<T, false>(c1, nb, xs, cur, nxt, o, mc1, flagged, invalid);
       }
-      // rates that are negative, NaN or infinite (the caller then raises; the loop above is branch-free)
-      for (int64_t j = 0; j < nb; ++j) invalid += (xs[j] >= T(0) && xs[j] <= max_rate) ? 0 : 1;
       if (flagged) {
         // some cones changed P too fast within the step (onsets of bright steps): redo those cones' step
         // with m substeps each, the cones of one m gathered into contiguous arrays (a vectorised loop)
@@ -212,16 +270,19 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate
           }
           if (cnt == 0) continue;
           const Consts<T> cm(consts + (m - 1) * NCONST);
+          T (*ws)[BLOCK] = w;
+          T (*wn)[BLOCK] = w2;
+          Mask<T> ignored = 0;
           for (int64_t sub = 0; sub < m; ++sub) {
-            for (int64_t i = 0; i < cnt; ++i) {
-              advance<T>(cm, gx[i], w[0][i], w[1][i], w[2][i], w[3][i], w[4][i], w[5][i], w[0][i], w[1][i],
-                         w[2][i], w[3][i], w[4][i], w[5][i]);
-            }
+            step_block<T, true>(cm, cnt, gx, ws, wn, wo, inf, ignored, ignored);
+            T (*t)[BLOCK] = ws;
+            ws = wn;
+            wn = t;
           }
           for (int64_t i = 0; i < cnt; ++i) {
             const int64_t j = group[i];
-            for (int s = 0; s < 6; ++s) nxt[s][j] = w[s][i];
-            o[j] = neg_k * w[5][i];
+            for (int s = 0; s < 6; ++s) nxt[s][j] = ws[s][i];
+            o[j] = ws[5][i];
           }
         }
       }
@@ -229,16 +290,18 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate
       cur = nxt;
       nxt = tmp;
     }
+    for (int64_t j = 0; j < nb; ++j) invalid |= -Mask<T>(!(cur[0][j] <= max_state));  // NaN or inf rates
+    for (int64_t j = 0; j < nb; ++j) cur[5][j] /= c1.neg_k;
     for (int s = 0; s < 6; ++s) std::memcpy(state + s * state_stride + c0, cur[s], nb * sizeof(T));
   }
-  return invalid;
+  return invalid ? 1 : 0;
 }
 
 }  // namespace
 
 extern "C" {
 
-int retinatorch_kernel_version() { return 2; }
+int retinatorch_kernel_version() { return 3; }
 
 int64_t retinatorch_exponential_f64(int64_t c_begin, int64_t c_end, int64_t n_steps, const double* rate,
                                     int64_t rate_stride, double* out, int64_t out_stride, double* state,

@@ -8,7 +8,7 @@ measured on, whole ``forward`` calls on 50,000 cones × 1 s take 1.2–1.5× les
 chunk and 4–8× less than eager, float32 and float64 (``benchmarks/photocurrent.py --speed-only``).
 Differences from the torch path: a cone whose PDE activity changes too fast within a step has that step
 redone with its own substep count (the torch path redoes the step of every cone with the largest count), so
-each cone's result is independent of the others; exp is a polynomial (< 2 ulp). Results agree with the torch
+each cone's result is independent of the others; exp is a polynomial (within 2.2 ulp). Results agree with the torch
 path to within 1e-9 pA in float64 (measured 4e-13 pA; tested).
 
 It serves inference only (no autograd: a gradient runs the torch path) on CPU tensors in float32 or float64
@@ -37,7 +37,7 @@ import torch
 __all__ = ["ExponentialKernel", "load_exponential_kernel", "kernel_cache_dir"]
 
 _SOURCE = Path(__file__).with_name("exponential_kernel.cpp")
-_VERSION = 2
+_VERSION = 3
 _N_CONSTANTS = 20
 _BLOCK = 256                   # cones per block in the kernel; threads get whole blocks
 _MIN_CONES_PER_THREAD = 2048   # below this one thread is faster than starting more

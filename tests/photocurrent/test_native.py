@@ -70,6 +70,22 @@ class TestAgainstTorchPath:
         eager = rt.PhotocurrentODE(params="foveal", max_pde_change=None)(rate, dt_s=1e-3, initial="dark")
         torch.testing.assert_close(ours, eager, rtol=0, atol=1e-9)
 
+    @pytest.mark.parametrize("dt", [2e-6, 1e-5, 1e-3])
+    def test_small_step_integrals(self, native_ode, dt):
+        # the kernel leaves out the torch path's small-z branch ((1 - e^{-z})/z as 1 - z/2 below z = ∫P dt =
+        # 1e-4) in blocks where z provably stays above 2e-4: at dt = 2e-6 it is kept (z ~ 6e-5 in darkness),
+        # at 1e-5 and 1e-3 left out; and a block with a cone started at a PDE activity far below its dark
+        # value keeps it at any step. All agree with eager (tolerance as test_plain_steps).
+        rate = torch.logspace(0, 7, 400, dtype=torch.float64).reshape(1, 1, -1).expand(1, 50, -1).contiguous()
+        rate[:, 25:] *= 1.05
+        state = native_ode.steady_state(rate[:, 0])[0].clone()
+        state[0, 300:, 1] = 1e-3                         # PDE activity of the last 100 cones (two blocks)
+        eager = rt.PhotocurrentODE(params="foveal")
+        for initial in ("steady", state):
+            with torch.no_grad():
+                ours = native_ode(rate, dt_s=dt, initial=initial)
+            torch.testing.assert_close(ours, eager(rate, dt_s=dt, initial=initial), rtol=0, atol=1e-9)
+
     def test_compiled_chunk_path_agrees(self):
         # the torch.compile path (no kernel) and the kernel, on mixed cones with onsets: both within the
         # scheme's accuracy of each other (they redo onset steps differently: 0.5% of the dark current)
@@ -198,6 +214,18 @@ class TestBadInput:
         rate[0, where, 4321] = value
         with pytest.raises(ValueError, match=match):
             native_ode(rate, dt_s=1e-3)
+
+    def test_huge_finite_rates_accepted(self, native_ode):
+        # the kernel catches NaN and inf by their lasting trace in the opsin state; finite rates so large
+        # that the opsin state overflows leave that trace too, and the caller's check must then let them
+        # pass, with the torch path's result
+        rate = torch.ones(1, 12, 3000, dtype=torch.float64)
+        rate[0, 5, 17], rate[0, 6, 2900] = 1e300, 1.7e308
+        with torch.no_grad():
+            ours = native_ode(rate, dt_s=1e-3)
+        eager = rt.PhotocurrentODE(params="foveal")(rate, dt_s=1e-3)
+        assert torch.isfinite(ours).all()
+        torch.testing.assert_close(ours, eager, rtol=0, atol=1e-9)
 
     def test_unavailable_kernel_falls_back(self, monkeypatch, tmp_path):
         monkeypatch.setenv("RETINATORCH_CACHE_DIR", str(tmp_path))
