@@ -26,6 +26,10 @@
 #include <limits>
 #include <type_traits>
 
+#if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+#endif
+
 #ifndef HILL_H
 #error "define HILL_H"
 #endif
@@ -109,6 +113,67 @@ inline T exp_neg(T z) {
   return z > E::limit ? T(0) : y;
 }
 
+#if defined(__AVX2__) && defined(__FMA__)
+// exp(-z) for four doubles on AVX2 (the double build's exp where the CPU has it; the polynomial above is the
+// portable one): -z = k ln2/64 + r, |r| <= ln2/128, e^{-z} = 2^{k/64} e^r with 2^{j/64} (j = k mod 64) from a
+// 64-entry table (one gather; the table's entries have j << 46 subtracted, so adding k << 46 to the bits puts
+// k div 64 into the exponent) and e^r = 1 + r + r^2 (1/2 + r/6 + r^2 (1/24 + r/120)) (truncation error
+// 3e-17); within 1.3 ulp (measured on 1e7 arguments), 1.3x faster than the polynomial of degree 11 on Zen 1.
+// NaN propagates; results below the smallest normal number are 0, as exp_neg.
+alignas(64) constexpr uint64_t kExp2Table[64] = {
+    0x3ff0000000000000ULL, 0x3fefec9a3e778061ULL, 0x3fefd9b0d3158574ULL, 0x3fefc74518759bc8ULL,
+    0x3fefb5586cf9890fULL, 0x3fefa3ec32d3d1a2ULL, 0x3fef9301d0125b51ULL, 0x3fef829aaea92de0ULL,
+    0x3fef72b83c7d517bULL, 0x3fef635beb6fcb75ULL, 0x3fef54873168b9aaULL, 0x3fef463b88628cd6ULL,
+    0x3fef387a6e756238ULL, 0x3fef2b4565e27cddULL, 0x3fef1e9df51fdee1ULL, 0x3fef1285a6e4030bULL,
+    0x3fef06fe0a31b715ULL, 0x3feefc08b26416ffULL, 0x3feef1a7373aa9cbULL, 0x3feee7db34e59ff7ULL,
+    0x3feedea64c123422ULL, 0x3feed60a21f72e2aULL, 0x3feece086061892dULL, 0x3feec6a2b5c13cd0ULL,
+    0x3feebfdad5362a27ULL, 0x3feeb9b2769d2ca7ULL, 0x3feeb42b569d4f82ULL, 0x3feeaf4736b527daULL,
+    0x3feeab07dd485429ULL, 0x3feea76f15ad2148ULL, 0x3feea47eb03a5585ULL, 0x3feea23882552225ULL,
+    0x3feea09e667f3bcdULL, 0x3fee9fb23c651a2fULL, 0x3fee9f75e8ec5f74ULL, 0x3fee9feb564267c9ULL,
+    0x3feea11473eb0187ULL, 0x3feea2f336cf4e62ULL, 0x3feea589994cce13ULL, 0x3feea8d99b4492edULL,
+    0x3feeace5422aa0dbULL, 0x3feeb1ae99157736ULL, 0x3feeb737b0cdc5e5ULL, 0x3feebd829fde4e50ULL,
+    0x3feec49182a3f090ULL, 0x3feecc667b5de565ULL, 0x3feed503b23e255dULL, 0x3feede6b5579fdbfULL,
+    0x3feee89f995ad3adULL, 0x3feef3a2b84f15fbULL, 0x3feeff76f2fb5e47ULL, 0x3fef0c1e904bc1d2ULL,
+    0x3fef199bdd85529cULL, 0x3fef27f12e57d14bULL, 0x3fef3720dcef9069ULL, 0x3fef472d4a07897cULL,
+    0x3fef5818dcfba487ULL, 0x3fef69e603db3285ULL, 0x3fef7c97337b9b5fULL, 0x3fef902ee78b3ff6ULL,
+    0x3fefa4afa2a490daULL, 0x3fefba1bee615a27ULL, 0x3fefd0765b6e4540ULL, 0x3fefe7c1819e90d8ULL,
+};
+
+inline __m256d exp_neg4(__m256d z) {
+  const __m256d limit = _mm256_set1_pd(708.0), shifter = _mm256_set1_pd(0x1.8p52);
+  const __m256d x = _mm256_sub_pd(_mm256_setzero_pd(), _mm256_min_pd(limit, z));  // min(limit, NaN) = NaN
+  const __m256d t = _mm256_fmadd_pd(x, _mm256_set1_pd(92.33248261689366), shifter);  // 64/ln2
+  const __m256d k = _mm256_sub_pd(t, shifter);
+  // ln2/64 in two parts, the first with a 36-bit mantissa (k ln2_hi is exact for |k| < 2^16)
+  const __m256d r = _mm256_fnmadd_pd(k, _mm256_set1_pd(2.572804622327669e-14),
+                                     _mm256_fnmadd_pd(k, _mm256_set1_pd(0.010830424696223417), x));
+  const __m256i kb = _mm256_castpd_si256(t);
+  const __m256i tb = _mm256_i64gather_epi64(reinterpret_cast<const long long*>(kExp2Table),
+                                           _mm256_and_si256(kb, _mm256_set1_epi64x(63)), 8);
+  const __m256d scale = _mm256_castsi256_pd(_mm256_add_epi64(tb, _mm256_slli_epi64(kb, 46)));
+  const __m256d r2 = _mm256_mul_pd(r, r);
+  const __m256d lo = _mm256_fmadd_pd(r, _mm256_set1_pd(1.0 / 6.0), _mm256_set1_pd(0.5));
+  const __m256d hi = _mm256_fmadd_pd(r, _mm256_set1_pd(1.0 / 120.0), _mm256_set1_pd(1.0 / 24.0));
+  const __m256d q = _mm256_fmadd_pd(r2, _mm256_fmadd_pd(r2, hi, lo), r);
+  const __m256d y = _mm256_fmadd_pd(scale, q, scale);
+  return _mm256_andnot_pd(_mm256_cmp_pd(z, limit, _CMP_GT_OQ), y);
+}
+#endif
+
+// ds[j] = e^{-zs[j]} for j < n; both arrays hold BLOCK values (the vector path reads and writes up to the
+// next multiple of 4, so every cone goes through the same instructions: no scalar remainder)
+inline void exp_block(const float* zs, float* ds, int64_t n) {
+  for (int64_t j = 0; j < n; ++j) ds[j] = exp_neg<float>(zs[j]);
+}
+
+inline void exp_block(const double* zs, double* ds, int64_t n) {
+#if defined(__AVX2__) && defined(__FMA__)
+  for (int64_t j = 0; j < n; j += 4) _mm256_store_pd(ds + j, exp_neg4(_mm256_load_pd(zs + j)));
+#else
+  for (int64_t j = 0; j < n; ++j) ds[j] = exp_neg<double>(zs[j]);
+#endif
+}
+
 // The step constants of one substep count (solvers._CONSTANTS), in the kernel's form: the state carries the
 // current w = -k u (pA) instead of u = g^h/(1 + Ca_slow/c_dark), so the output needs no multiplication.
 template <typename T>
@@ -165,7 +230,8 @@ inline void step_block(const Consts<T>& c, int64_t nb, const T* __restrict__ xs,
     neg |= -Mask<T>(x < T(0));
   }
   // ... e^{-z}, ...
-  for (int64_t j = 0; j < nb; ++j) ds[j] = exp_neg<T>(zs[j]);
+  for (int64_t j = nb; j < ((nb + 3) & ~int64_t(3)); ++j) zs[j] = T(0);  // exp_block's padding
+  exp_block(zs, ds, nb);
   // ... the cGMP: g1 = g e^{-z} + s_max h (1 - e^{-z}) / (z (1 + (C_1/2 / k_Gc)^n)), ...
   for (int64_t j = 0; j < nb; ++j) {
     const T z = zs[j], decay = ds[j];

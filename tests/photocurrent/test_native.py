@@ -79,12 +79,32 @@ class TestAgainstTorchPath:
         rate = torch.logspace(0, 7, 400, dtype=torch.float64).reshape(1, 1, -1).expand(1, 50, -1).contiguous()
         rate[:, 25:] *= 1.05
         state = native_ode.steady_state(rate[:, 0])[0].clone()
-        state[0, 300:, 1] = 1e-3                         # PDE activity of the last 100 cones (two blocks)
+        state[0, 300:, 1] = 1e-3                         # the last 100 cones (all in the second block)
         eager = rt.PhotocurrentODE(params="foveal")
         for initial in ("steady", state):
             with torch.no_grad():
                 ours = native_ode(rate, dt_s=dt, initial=initial)
             torch.testing.assert_close(ours, eager(rate, dt_s=dt, initial=initial), rtol=0, atol=1e-9)
+
+    def test_portable_build(self, native_ode, monkeypatch, tmp_path):
+        # where torch reports no AVX2 the kernel is built without -mavx2/-mfma: the portable exp (the degree-11
+        # polynomial, not the AVX2 table-and-gather one) and no FMA. Plain steps against eager, onsets (the
+        # per-cone redo, which eager does not share on mixed cones) against the AVX2 build; tolerances as
+        # test_plain_steps (arithmetic alone)
+        monkeypatch.setenv("RETINATORCH_CACHE_DIR", str(tmp_path))
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "DEFAULT")
+        kernel = load_exponential_kernel(3, 4)
+        assert isinstance(kernel, ExponentialKernel) and str(kernel.path).startswith(str(tmp_path))
+        ode = rt.PhotocurrentODE(params="foveal")
+        for dtype, atol in ((torch.float64, 1e-9), (torch.float32, 5e-3)):
+            rate = _dim_varying(dtype)
+            onsets = rate.clone()
+            onsets[:, 100:] *= 100
+            with torch.no_grad():
+                for x, ref in ((rate, ode(rate, dt_s=1e-3)), (onsets, native_ode(onsets, dt_s=1e-3))):
+                    ours = exponential_integrate(ode.rhs, ode.rhs.steady_state(x[:, 0]), x, 1e-3, time_dim=1,
+                                                 native=kernel)
+                    torch.testing.assert_close(ours, ref, rtol=0, atol=atol)
 
     def test_compiled_chunk_path_agrees(self):
         # the torch.compile path (no kernel) and the kernel, on mixed cones with onsets: both within the
