@@ -25,6 +25,7 @@ from reference import reference_current  # noqa: E402
 
 DARK = 86.15125
 LEVELS = (0.0, 1e2, 1e4, 1e6, 1e7)
+REPEATS = 3       # speed table: best and median of this many interleaved calls per cell
 
 
 def trace(level, T=300, onset=50):
@@ -87,7 +88,9 @@ def main(speed_only=False):
 
 
 def speed():
-    print("\n## Speed: exponential method, 50,000 cones × 1 s at 1 kHz (step to the level at 300 ms)")
+    print("\n## Speed: exponential method, 50,000 cones × 1 s at 1 kHz (step to the level at 300 ms; noise: a "
+          "rate of 1e4 R*/s times e^N(0,1), new for every cone and step, from 300 ms)")
+    print(f"(seconds per forward call, best / median of {REPEATS})")
     print("| level R*/s | dtype | eager s | torch.compile chunk s | C++ kernel s |")
     print("|---|---|---|---|---|")
     native = rt.PhotocurrentODE(params="foveal", compile=True)
@@ -104,18 +107,25 @@ def speed():
         warm[:, 10:] = 1e7                                    # ... and the onset redo step
         with torch.no_grad():
             compiled_chunk(warm)
-        for lv in (0.0, 1e2, 1e4, 1e6, 1e7):
+        noise = torch.Generator().manual_seed(0)
+        for lv in (0.0, 1e2, 1e4, 1e6, 1e7, "noise"):
             rate = torch.zeros(1, 1000, 50_000, dtype=dtype)
-            rate[:, 300:] = lv
-            times = []
-            for fn in (lambda x: eager(x, dt_s=1e-3, initial="dark"), compiled_chunk,
-                       lambda x: native(x, dt_s=1e-3, initial="dark")):
-                t = time.perf_counter()
-                with torch.no_grad():
-                    out = fn(rate)          # kept until timed: freeing 400 MB is not part of the call
-                times.append(time.perf_counter() - t)
-                del out
-            print(f"| {lv:.0e} | {str(dtype)[6:]} | {times[0]:.2f} | {times[1]:.2f} | {times[2]:.2f} |")
+            if lv == "noise":       # every cone and step different: 1e4 R*/s times e^N(0, 1) from 300 ms
+                rate[:, 300:] = 1e4 * torch.randn(1, 700, 50_000, generator=noise, dtype=dtype).exp()
+            else:
+                rate[:, 300:] = lv
+            times = [[], [], []]
+            for _ in range(REPEATS):            # interleaved, so a slow phase of the host hits every column
+                for fn, ts in zip((lambda x: eager(x, dt_s=1e-3, initial="dark"), compiled_chunk,
+                                   lambda x: native(x, dt_s=1e-3, initial="dark")), times):
+                    t = time.perf_counter()
+                    with torch.no_grad():
+                        out = fn(rate)      # kept until timed: freeing 400 MB is not part of the call
+                    ts.append(time.perf_counter() - t)
+                    del out
+            cells = " | ".join(f"{min(ts):.2f} / {float(np.median(ts)):.2f}" for ts in times)
+            label = lv if isinstance(lv, str) else f"{lv:.0e}"
+            print(f"| {label} | {str(dtype)[6:]} | {cells} |")
 
 
 def tradeoff(refs):

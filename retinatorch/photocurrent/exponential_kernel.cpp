@@ -41,6 +41,7 @@ namespace {
 
 constexpr int64_t BLOCK = 256;  // cones per block: 2 x 6 state arrays of 256 doubles = 24 KiB (L1 is 32 KiB)
 constexpr int NCONST = 20;      // the layout of solvers._CONSTANTS
+constexpr int64_t PREFETCH_STEPS = 2;  // the rates of this many steps ahead are prefetched
 
 template <typename T, int E>
 inline T ipow(T x) {
@@ -174,6 +175,26 @@ inline void exp_block(const double* zs, double* ds, int64_t n) {
 #endif
 }
 
+// o[0 .. n) = w[0 .. n): the currents of one step. On AVX2, with non-temporal stores where the row is
+// aligned: the output is written once and read only after the call, so it bypasses the cache, which saves
+// reading each line before it is written (integrate ends with a store fence).
+template <typename T>
+inline void store_row(T* o, const T* w, int64_t n) {
+  int64_t j = 0;
+#if defined(__AVX2__) && defined(__FMA__)
+  if ((reinterpret_cast<uintptr_t>(o) & 31) == 0) {
+    for (; j + int64_t(32 / sizeof(T)) <= n; j += 32 / sizeof(T)) {
+      if constexpr (sizeof(T) == 8) {
+        _mm256_stream_pd(o + j, _mm256_load_pd(w + j));
+      } else {
+        _mm256_stream_ps(o + j, _mm256_load_ps(w + j));
+      }
+    }
+  }
+#endif
+  for (; j < n; ++j) o[j] = w[j];
+}
+
 // The step constants of one substep count (solvers._CONSTANTS), in the kernel's form: the state carries the
 // current w = -k u (pA) instead of u = g^h/(1 + Ca_slow/c_dark), so the output needs no multiplication.
 template <typename T>
@@ -201,7 +222,7 @@ using Mask = std::conditional_t<sizeof(T) == 8, int64_t, int32_t>;
 // sides are computed, branch-free); without it the quotient is computed directly.
 template <typename T, bool SMALL_Z>
 inline void step_block(const Consts<T>& c, int64_t nb, const T* __restrict__ xs, const T (*cur)[BLOCK],
-                       T (*nxt)[BLOCK], T* __restrict__ o, T mc1, Mask<T>& flagged, Mask<T>& negative) {
+                       T (*nxt)[BLOCK], T mc1, Mask<T>& flagged, Mask<T>& negative) {
   const T* __restrict__ r0 = cur[0];
   const T* __restrict__ p0 = cur[1];
   const T* __restrict__ ca0 = cur[2];
@@ -254,7 +275,6 @@ inline void step_block(const Consts<T>& c, int64_t nb, const T* __restrict__ xs,
     const T wn = ipow<T, HILL_H>(g1[j]) / (c.w_0 + csn * c.w_cs);
     cs1[j] = csn, w1[j] = wn;
     ca1[j] = ca0[j] * c.ca_e + (w + wn) * c.ca_w;
-    o[j] = wn;
   }
   flagged |= f;
   negative |= neg;
@@ -276,8 +296,8 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate
   alignas(64) T a[6][BLOCK];
   alignas(64) T b[6][BLOCK];
   alignas(64) T w[6][BLOCK];   // the cones redone with one substep count, gathered: start and end of a
-  alignas(64) T w2[6][BLOCK];  // substep (swapped), their rates and currents
-  alignas(64) T gx[BLOCK], wo[BLOCK];
+  alignas(64) T w2[6][BLOCK];  // substep (swapped), and their rates
+  alignas(64) T gx[BLOCK];
   int64_t redo_cone[BLOCK], redo_m[BLOCK], group[BLOCK];
   const Consts<T> c1(consts);
   const T mc1 = max_change > 0 ? T(1) + T(max_change) : std::numeric_limits<T>::infinity();  // no check: inf
@@ -303,10 +323,14 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate
       const T* __restrict__ xs = rate + k * rate_stride + c0;
       T* __restrict__ o = out + (k + 1) * out_stride + c0;
       Mask<T> flagged = 0;
+      if (k + PREFETCH_STEPS < n_steps) {   // rows are far apart: the hardware prefetcher starts each one late
+        const char* ahead = reinterpret_cast<const char*>(xs + PREFETCH_STEPS * rate_stride);
+        for (int64_t byte = 0; byte < nb * int64_t(sizeof(T)); byte += 64) __builtin_prefetch(ahead + byte, 0, 3);
+      }
       if (small_z) {
-        step_block<T, true>(c1, nb, xs, cur, nxt, o, mc1, flagged, invalid);
+        step_block<T, true>(c1, nb, xs, cur, nxt, mc1, flagged, invalid);
       } else {
-        step_block<T, false>(c1, nb, xs, cur, nxt, o, mc1, flagged, invalid);
+        step_block<T, false>(c1, nb, xs, cur, nxt, mc1, flagged, invalid);
       }
       if (flagged) {
         // some cones changed P too fast within the step (onsets of bright steps): redo those cones' step
@@ -340,7 +364,7 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate
           T (*wn)[BLOCK] = w2;
           Mask<T> ignored = 0;
           for (int64_t sub = 0; sub < m; ++sub) {
-            step_block<T, true>(cm, cnt, gx, ws, wn, wo, inf, ignored, ignored);
+            step_block<T, true>(cm, cnt, gx, ws, wn, inf, ignored, ignored);
             T (*t)[BLOCK] = ws;
             ws = wn;
             wn = t;
@@ -348,10 +372,10 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate
           for (int64_t i = 0; i < cnt; ++i) {
             const int64_t j = group[i];
             for (int s = 0; s < 6; ++s) nxt[s][j] = ws[s][i];
-            o[j] = ws[5][i];
           }
         }
       }
+      store_row(o, nxt[5], nb);
       T (*tmp)[BLOCK] = cur;
       cur = nxt;
       nxt = tmp;
@@ -360,6 +384,9 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate
     for (int64_t j = 0; j < nb; ++j) cur[5][j] /= c1.neg_k;
     for (int s = 0; s < 6; ++s) std::memcpy(state + s * state_stride + c0, cur[s], nb * sizeof(T));
   }
+#if defined(__AVX2__) && defined(__FMA__)
+  _mm_sfence();  // the non-temporal stores of store_row are visible before the caller reads the output
+#endif
   return invalid ? 1 : 0;
 }
 
