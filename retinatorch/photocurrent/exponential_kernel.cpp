@@ -9,9 +9,12 @@
 // a block runs as four short branch-free loops that the compiler vectorises (the linear updates; e^{-z}; the
 // cGMP; the current and calcium): one loop holding the whole step per cone has a dependency chain of some
 // hundred cycles per vector, longer than the out-of-order window can overlap, and ran 1.4x slower on the
-// Zen 1 CPU the project is measured on. exp is computed by a Cody-Waite reduction and a near-minimax
-// polynomial of degree 11 (double) or 6 (float), within 2.2 ulp (measured on 2e7 arguments), since libm's exp does not vectorise without
-// -ffast-math. The state carries the current w = -k u (pA) in place of u.
+// Zen 1 CPU the project is measured on. libm's exp does not vectorise without -ffast-math, so exp is our own:
+// on AVX2 (double) a 64-entry table of 2^(j/64), gathered, times a degree-5 polynomial (1.3 ulp); elsewhere
+// a Cody-Waite reduction and a near-minimax polynomial of degree 11 (double) or 6 (float) (2.2 ulp; both
+// measured on 1e7 arguments). The state carries the current w = -k u (pA) in place of u. Each step's
+// currents go to the output in one pass, with non-temporal stores on AVX2, and the rates of two steps ahead
+// are prefetched (each row of a block is far from the last).
 //
 // One substep per input step (other substep counts run on the torch path). Where a cone's PDE activity changes
 // by more than max_change (relative) within a step, that cone's step is redone from its start with

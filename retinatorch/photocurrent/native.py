@@ -3,21 +3,24 @@ r"""A C++ kernel for the exponential scheme on the CPU, built at first use (``Ph
 The step is the one of :func:`retinatorch.photocurrent.solvers._advance` (the same equations, constants and
 PDE-change check); what differs is the loop: each call takes a block of 256 cones through every time step
 with the state in L1-sized arrays, so no intermediate goes to memory (the ``torch.compile`` d chunk stores
-and reloads about fifteen full-length intermediates every 8 steps). On the 2-core CPU this project is
-measured on, whole ``forward`` calls on 50,000 cones × 1 s take 1.2–1.5× less time than with the compiled
-chunk and 4–8× less than eager, float32 and float64 (``benchmarks/photocurrent.py --speed-only``).
+and reloads about fifteen full-length intermediates every 8 steps), and each step of a block runs as four
+short vectorised loops (the source's header says why). On the 2-core CPU this project is measured on, whole
+``forward`` calls on 50,000 cones × 1 s take 1.5–2× less time than with the compiled chunk and 5–7× less
+than eager, float32 and float64 (``benchmarks/photocurrent.py --speed-only``).
 Differences from the torch path: a cone whose PDE activity changes too fast within a step has that step
 redone with its own substep count (the torch path redoes the step of every cone with the largest count), so
-each cone's result is independent of the others; exp is a polynomial (within 2.2 ulp). Results agree with the torch
-path to within 1e-9 pA in float64 (measured 4e-13 pA; tested).
+each cone's result is independent of the others; exp is our own (a table and a polynomial on AVX2, 1.3 ulp;
+a polynomial elsewhere, 2.2 ulp). Results agree with the torch path to within 1e-9 pA in float64 (measured
+4e-13 pA; tested, for the AVX2 and the portable build).
 
 It serves inference only (no autograd: a gradient runs the torch path) on CPU tensors in float32 or float64
 with one substep per input step and integer Hill exponents. The source (``exponential_kernel.cpp``, no
 torch headers) is compiled once per source, flags and exponents with the system C++ compiler (``$CXX``, or
 ``c++``/``g++``/``clang++`` on the PATH) into ``$RETINATORCH_CACHE_DIR`` (default
-``~/.cache/retinatorch``; a per-user temporary folder where that is not writable) and loaded with :mod:`ctypes`; calls release the GIL, so cones are split over
-``torch.get_num_threads()`` Python threads. Where no compiler is found or the build fails,
-:func:`load_exponential_kernel` warns and returns None, and the layer runs its torch path.
+``~/.cache/retinatorch``; a per-user temporary folder where that is not writable) and loaded with
+:mod:`ctypes`; calls release the GIL, so cones are split over ``torch.get_num_threads()`` Python threads.
+Where no compiler is found or the build fails, :func:`load_exponential_kernel` warns and returns None, and
+the layer runs its torch path.
 """
 from __future__ import annotations
 
@@ -117,8 +120,10 @@ class ExponentialKernel:
         ``out[1:] (T, N)``; ``table (M, 20)`` float64 holds the step constants for 1 .. M substeps
         (:data:`retinatorch.photocurrent.solvers._CONSTANTS` order). Every tensor must be contiguous in
         its rows and of one dtype (``table`` float64); ``max_change`` None disables the substep check.
-        Returns how many of the rates it read (rows ``0 .. T-2``) are negative, NaN or infinite: the kernel
-        checks them in its loop, so the caller need not scan the input first (0: all valid)."""
+        Returns 0 where every rate it read (rows ``0 .. T-2``) is finite and non-negative, else a positive
+        count (of threads that may have read one; a rate so large that the opsin state overflows counts too):
+        the kernel checks the rates in its loop, so the caller need not scan the input first, and checks them
+        itself only where this is non-zero."""
         fn = self._fns[rate_t.dtype]
         T, n = rate_t.shape
         for name, t, shape in (("state", state, (6, n)), ("out", out, (T, n))):
