@@ -287,15 +287,17 @@ inline void step_block(const Consts<T>& c, int64_t nb, const T* __restrict__ xs,
 // current after step k to out[(k + 1) * out_stride + cone]. state is (6, state_stride): r, p, ca, cs, g, u,
 // updated in place to the final state. consts holds NCONST values for each substep count m = 1 .. max_m at
 // consts + (m - 1) * NCONST (m = 1: the plain step). max_change <= 0 disables the PDE-change check.
+// With next_block (a counter shared by the threads of one call, starting at 0), the blocks of BLOCK cones
+// are taken one at a time from it; without (nullptr), all of them in order.
 // Returns non-zero where a rate read may be negative, NaN or infinite (0: all valid); the caller then checks
 // the rates. Negative rates are caught in the loop. NaN and infinity are caught by the final opsin state:
 // r1 = r e^{-σh} + x r_x is NaN or infinite whenever x or r is (r_x >= 0 and e^{-σh} > 0 are finite), so a
 // non-finite rate leaves the opsin state of its cone non-finite for good (so may a finite rate near the
 // largest number, overflowing r: the caller's check then finds nothing and the results stand).
 template <typename T>
-int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate, int64_t rate_stride, T* out,
-                  int64_t out_stride, T* state, int64_t state_stride, const double* consts, int64_t max_m,
-                  double max_change) {
+int64_t integrate(int64_t c_begin, int64_t c_end, int64_t* next_block, int64_t n_steps, const T* rate,
+                  int64_t rate_stride, T* out, int64_t out_stride, T* state, int64_t state_stride,
+                  const double* consts, int64_t max_m, double max_change) {
   alignas(64) T a[6][BLOCK];
   alignas(64) T b[6][BLOCK];
   alignas(64) T w[6][BLOCK];   // the cones redone with one substep count, gathered: start and end of a
@@ -306,7 +308,12 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate
   const T mc1 = max_change > 0 ? T(1) + T(max_change) : std::numeric_limits<T>::infinity();  // no check: inf
   const T inf = std::numeric_limits<T>::infinity(), max_state = std::numeric_limits<T>::max();
   Mask<T> invalid = 0;
-  for (int64_t c0 = c_begin; c0 < c_end; c0 += BLOCK) {
+  for (int64_t i = 0;; ++i) {
+    // the blocks in order, or (shared counter) the next block no thread has taken: threads that run slower
+    // (a busy core) then take fewer blocks, and a block's result does not depend on which thread ran it
+    const int64_t blk = next_block ? __atomic_fetch_add(next_block, 1, __ATOMIC_RELAXED) : i;
+    const int64_t c0 = c_begin + blk * BLOCK;
+    if (c0 >= c_end) break;
     const int64_t nb = (c_end - c0) < BLOCK ? (c_end - c0) : BLOCK;
     for (int s = 0; s < 6; ++s) std::memcpy(a[s], state + s * state_stride + c0, nb * sizeof(T));
     // the state carries w = -k u
@@ -397,20 +404,22 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t n_steps, const T* rate
 
 extern "C" {
 
-int retinatorch_kernel_version() { return 3; }
+int retinatorch_kernel_version() { return 4; }
 
-int64_t retinatorch_exponential_f64(int64_t c_begin, int64_t c_end, int64_t n_steps, const double* rate,
-                                    int64_t rate_stride, double* out, int64_t out_stride, double* state,
-                                    int64_t state_stride, const double* consts, int64_t max_m, double max_change) {
-  return integrate<double>(c_begin, c_end, n_steps, rate, rate_stride, out, out_stride, state, state_stride,
-                           consts, max_m, max_change);
+int64_t retinatorch_exponential_f64(int64_t c_begin, int64_t c_end, int64_t* next_block, int64_t n_steps,
+                                    const double* rate, int64_t rate_stride, double* out, int64_t out_stride,
+                                    double* state, int64_t state_stride, const double* consts, int64_t max_m,
+                                    double max_change) {
+  return integrate<double>(c_begin, c_end, next_block, n_steps, rate, rate_stride, out, out_stride, state, state_stride,
+                        consts, max_m, max_change);
 }
 
-int64_t retinatorch_exponential_f32(int64_t c_begin, int64_t c_end, int64_t n_steps, const float* rate,
-                                    int64_t rate_stride, float* out, int64_t out_stride, float* state,
-                                    int64_t state_stride, const double* consts, int64_t max_m, double max_change) {
-  return integrate<float>(c_begin, c_end, n_steps, rate, rate_stride, out, out_stride, state, state_stride,
-                          consts, max_m, max_change);
+int64_t retinatorch_exponential_f32(int64_t c_begin, int64_t c_end, int64_t* next_block, int64_t n_steps,
+                                    const float* rate, int64_t rate_stride, float* out, int64_t out_stride,
+                                    float* state, int64_t state_stride, const double* consts, int64_t max_m,
+                                    double max_change) {
+  return integrate<float>(c_begin, c_end, next_block, n_steps, rate, rate_stride, out, out_stride, state, state_stride,
+                        consts, max_m, max_change);
 }
 
 }  // extern "C"

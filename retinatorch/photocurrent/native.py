@@ -40,9 +40,8 @@ import torch
 __all__ = ["ExponentialKernel", "load_exponential_kernel", "kernel_cache_dir"]
 
 _SOURCE = Path(__file__).with_name("exponential_kernel.cpp")
-_VERSION = 3
+_VERSION = 4
 _N_CONSTANTS = 20
-_BLOCK = 256                   # cones per block in the kernel; threads get whole blocks
 _MIN_CONES_PER_THREAD = 2048   # below this one thread is faster than starting more
 
 
@@ -105,7 +104,7 @@ class ExponentialKernel:
         for dtype, name in ((torch.float64, "retinatorch_exponential_f64"),
                             (torch.float32, "retinatorch_exponential_f32")):
             fn = getattr(lib, name)
-            fn.argtypes = [i64, i64, i64, ptr, i64, ptr, i64, ptr, i64, ptr, i64, f64]
+            fn.argtypes = [i64, i64, ptr, i64, ptr, i64, ptr, i64, ptr, i64, ptr, i64, f64]
             fn.restype = ctypes.c_int64
             self._fns[dtype] = fn
         self._lib = lib
@@ -142,21 +141,21 @@ class ExponentialKernel:
                 state.stride(0), table.data_ptr(), table.shape[0], mc)
         workers = max(1, min(threads or torch.get_num_threads(), n // _MIN_CONES_PER_THREAD))
         if workers == 1:
-            return int(fn(0, n, *args))
-        blocks = -(-n // _BLOCK)
-        bounds = [min(n, (blocks * i // workers) * _BLOCK) for i in range(workers + 1)]
+            return int(fn(0, n, None, *args))
+        # the threads take blocks of 256 cones from a shared counter (a thread on a busy core takes fewer)
+        next_block = ctypes.c_int64(0)
         errors, invalid = [], []
 
-        def work(a, b):
+        def work():
             try:
-                invalid.append(int(fn(a, b, *args)))      # ctypes releases the GIL for the call
+                invalid.append(int(fn(0, n, ctypes.byref(next_block), *args)))   # ctypes releases the GIL
             except BaseException as e:  # pragma: no cover - ctypes raises only on argument conversion
                 errors.append(e)
 
-        pool = [threading.Thread(target=work, args=(bounds[i], bounds[i + 1])) for i in range(1, workers)]
+        pool = [threading.Thread(target=work) for _ in range(1, workers)]
         for t in pool:
             t.start()
-        work(bounds[0], bounds[1])
+        work()
         for t in pool:
             t.join()
         if errors:
