@@ -406,20 +406,16 @@ extern "C" {
 
 int retinatorch_kernel_version() { return 4; }
 
-int64_t retinatorch_exponential_f64(int64_t c_begin, int64_t c_end, int64_t* next_block, int64_t n_steps,
-                                    const double* rate, int64_t rate_stride, double* out, int64_t out_stride,
-                                    double* state, int64_t state_stride, const double* consts, int64_t max_m,
-                                    double max_change) {
-  return integrate<double>(c_begin, c_end, next_block, n_steps, rate, rate_stride, out, out_stride, state, state_stride,
-                        consts, max_m, max_change);
-}
+// the entry points, one per floating-point type (integrate's arguments)
+#define RETINATORCH_EXPONENTIAL(name, T)                                                                    \
+  int64_t name(int64_t c_begin, int64_t c_end, int64_t* next_block, int64_t n_steps, const T* rate,         \
+               int64_t rate_stride, T* out, int64_t out_stride, T* state, int64_t state_stride,             \
+               const double* consts, int64_t max_m, double max_change) {                                    \
+    return integrate<T>(c_begin, c_end, next_block, n_steps, rate, rate_stride, out, out_stride, state,     \
+                        state_stride, consts, max_m, max_change);                                           \
+  }
 
-int64_t retinatorch_exponential_f32(int64_t c_begin, int64_t c_end, int64_t* next_block, int64_t n_steps,
-                                    const float* rate, int64_t rate_stride, float* out, int64_t out_stride,
-                                    float* state, int64_t state_stride, const double* consts, int64_t max_m,
-                                    double max_change) {
-  return integrate<float>(c_begin, c_end, next_block, n_steps, rate, rate_stride, out, out_stride, state, state_stride,
-                        consts, max_m, max_change);
-}
+RETINATORCH_EXPONENTIAL(retinatorch_exponential_f64, double)
+RETINATORCH_EXPONENTIAL(retinatorch_exponential_f32, float)
 
 }  // extern "C"
