@@ -202,15 +202,17 @@ inline void store_row(T* o, const T* w, int64_t n) {
 // current w = -k u (pA) instead of u = g^h/(1 + Ca_slow/c_dark), so the output needs no multiplication.
 template <typename T>
 struct Consts {
-  T r_es, r_x, p_ef, p_r, p_x, p_0, i_p, i_r, i_x, i_0, s_max_h, inv_kgc, ca_e_h, ca_e, cs_e, cs_1me;
-  T ca_w_h, ca_w;   // ca_u_h / -k, ca_u / -k: the calcium influx from w
+  T r_es, r_x, p_ef, p_r, p_x, p_0, i_p, i_r, i_x, i_0, s_max_h, ca_e, cs_e;
+  T q_e, q_w;       // the half-step calcium over k_Gc, q = C_1/2 / k_Gc = Ca q_e + w q_w: ca_e_h / k_Gc, ...
+  T cs_q;           // ... which the slow calcium relaxes to: (1 - e^{-β_s h}) k_Gc
+  T ca_w;           // ca_u / -k: the calcium influx from w
   T w_0, w_cs;      // w = g^h / (w_0 + Ca_slow w_cs): -1/k, -1/(k c_dark)
   T neg_k;
   T p_floor;        // the PDE activity in darkness, eta/phi = p_0 / (1 - p_ef)
   explicit Consts(const double* c)
       : r_es(T(c[0])), r_x(T(c[1])), p_ef(T(c[2])), p_r(T(c[3])), p_x(T(c[4])), p_0(T(c[5])), i_p(T(c[6])),
-        i_r(T(c[7])), i_x(T(c[8])), i_0(T(c[9])), s_max_h(T(c[10])), inv_kgc(T(c[11])), ca_e_h(T(c[13])),
-        ca_e(T(c[15])), cs_e(T(c[17])), cs_1me(T(c[18])), ca_w_h(T(-c[14] / c[19])), ca_w(T(-c[16] / c[19])),
+        i_r(T(c[7])), i_x(T(c[8])), i_0(T(c[9])), s_max_h(T(c[10])), ca_e(T(c[15])), cs_e(T(c[17])),
+        q_e(T(c[13] * c[11])), q_w(T(-c[14] / c[19] * c[11])), cs_q(T(c[18] / c[11])), ca_w(T(-c[16] / c[19])),
         w_0(T(-1.0 / c[19])), w_cs(T(-c[12] / c[19])), neg_k(T(-c[19])), p_floor(T(c[5] / (1.0 - c[2]))) {}
 };
 
@@ -256,25 +258,25 @@ inline void step_block(const Consts<T>& c, int64_t nb, const T* __restrict__ xs,
   // ... e^{-z}, ...
   for (int64_t j = nb; j < ((nb + 3) & ~int64_t(3)); ++j) zs[j] = T(0);  // exp_block's padding
   exp_block(zs, ds, nb);
-  // ... the cGMP: g1 = g e^{-z} + s_max h (1 - e^{-z}) / (z (1 + (C_1/2 / k_Gc)^n)), ...
+  // ... the cGMP: g1 = g e^{-z} + s_max h (1 - e^{-z}) / (z (1 + q^n)), q = C_1/2 / k_Gc, ...
   for (int64_t j = 0; j < nb; ++j) {
     const T z = zs[j], decay = ds[j];
-    T num, zden;
+    T syn, zden;      // s_max h (1 - e^{-z}) and z, or near z = 0 s_max h (1 - z/2) and 1
     if constexpr (SMALL_Z) {
-      num = z < T(1e-4) ? T(1) - T(0.5) * z : T(1) - decay;
+      syn = c.s_max_h * (z < T(1e-4) ? T(1) - T(0.5) * z : T(1) - decay);
       zden = z < T(1e-4) ? T(1) : z;
     } else {
-      num = T(1) - decay;
+      syn = c.s_max_h * (T(1) - decay);
       zden = z;
     }
-    const T ca_half = ca0[j] * c.ca_e_h + w0[j] * c.ca_w_h;
-    zs[j] = ca_half;  // z is no longer needed
-    g1[j] = g0[j] * decay + c.s_max_h * num / (zden * (T(1) + ipow<T, HILL_N>(ca_half * c.inv_kgc)));
+    const T q = ca0[j] * c.q_e + w0[j] * c.q_w;
+    zs[j] = q;  // z is no longer needed
+    g1[j] = g0[j] * decay + syn / (zden * (T(1) + ipow<T, HILL_N>(q)));
   }
   // ... and the slow calcium, the current and the calcium
   for (int64_t j = 0; j < nb; ++j) {
-    const T ca_half = zs[j], w = w0[j];
-    const T csn = cs0[j] * c.cs_e + ca_half * c.cs_1me;
+    const T w = w0[j];
+    const T csn = cs0[j] * c.cs_e + zs[j] * c.cs_q;
     const T wn = ipow<T, HILL_H>(g1[j]) / (c.w_0 + csn * c.w_cs);
     cs1[j] = csn, w1[j] = wn;
     ca1[j] = ca0[j] * c.ca_e + (w + wn) * c.ca_w;
