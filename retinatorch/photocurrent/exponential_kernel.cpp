@@ -42,7 +42,8 @@
 
 namespace {
 
-constexpr int64_t BLOCK = 256;  // cones per block: 2 x 6 state arrays of 256 doubles = 24 KiB (L1 is 32 KiB)
+constexpr int64_t BLOCK = 256;  // cones per block: 2 x 6 state arrays of 256 doubles (24 KiB) and two
+                                // temporaries (4 KiB) fit the 32 KiB L1
 constexpr int NCONST = 20;      // the layout of solvers._CONSTANTS
 constexpr int64_t PREFETCH_STEPS = 2;  // the rates of this many steps ahead are prefetched
 
@@ -123,7 +124,8 @@ inline T exp_neg(T z) {
 // 64-entry table (one gather; the table's entries have j << 46 subtracted, so adding k << 46 to the bits puts
 // k div 64 into the exponent) and e^r = 1 + r + r^2 (1/2 + r/6 + r^2 (1/24 + r/120)) (truncation error
 // 3e-17); within 1.3 ulp (measured on 1e7 arguments), 1.3x faster than the polynomial of degree 11 on Zen 1.
-// NaN propagates; results below the smallest normal number are 0, as exp_neg.
+// NaN propagates; results below the smallest normal number are 0, as exp_neg. The entries: 2^(j/64)
+// correctly rounded (computed with mpmath at 40 digits), as bits, minus j << 46.
 alignas(64) constexpr uint64_t kExp2Table[64] = {
     0x3ff0000000000000ULL, 0x3fefec9a3e778061ULL, 0x3fefd9b0d3158574ULL, 0x3fefc74518759bc8ULL,
     0x3fefb5586cf9890fULL, 0x3fefa3ec32d3d1a2ULL, 0x3fef9301d0125b51ULL, 0x3fef829aaea92de0ULL,
