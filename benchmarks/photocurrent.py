@@ -2,13 +2,15 @@
 
 Workload: a step from darkness to each light level at t = 50 ms, 300 ms long. Error: max |I - I_ref| in
 percent of the dark current (86.15 pA) against scipy LSODA at rtol 1e-10 (restarted at each input step).
-Speed: 50,000 cones × 1 s at 1 kHz for the exponential method: eager, the torch.compile d 8-step chunk
-(the path ``compile=True`` takes when a gradient is needed) and the C++ kernel (``compile=True`` for CPU
-inference); whole ``forward`` calls, input checks included. torchdiffeq methods on 1,000 cones × 0.3 s
+Speed: 50,000 cones × 1 s at 1 kHz for the exponential method (steps, and a noise input that differs for
+every cone and step): eager, the torch.compile d 8-step chunk (the path ``compile=True`` takes when a
+gradient is needed) and the C++ kernel (``compile=True`` for CPU inference); whole ``forward`` calls, input
+checks included. torchdiffeq methods on 1,000 cones × 0.3 s
 (they are far slower), extrapolated per cone-second.
 
-Run: ``.venv/bin/python benchmarks/photocurrent.py`` (about ten minutes; ``--speed-only``: the speed table
-alone, about two). The machine is noisy: compare the columns of one run.
+Run: ``.venv/bin/python benchmarks/photocurrent.py`` (about twelve minutes; ``--speed-only``: the speed table
+alone, about three). The machine is noisy: compare the columns of one run (each cell is the best and the
+median of 3 calls, interleaved with the other columns').
 """
 import sys
 import time
