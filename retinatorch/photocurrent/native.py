@@ -5,8 +5,8 @@ PDE-change check); what differs is the loop: each call takes a block of 256 cone
 with the state in L1-sized arrays, so no intermediate goes to memory (the ``torch.compile`` d chunk stores
 and reloads about fifteen full-length intermediates every 8 steps), and each step of a block runs as four
 short vectorised loops (the source's header says why). On the 2-core CPU this project is measured on, whole
-``forward`` calls on 50,000 cones × 1 s take 1.5–2× less time than with the compiled chunk and 5–7× less
-than eager, float32 and float64 (``benchmarks/photocurrent.py --speed-only``).
+``forward`` calls on 50,000 cones × 1 s take 1.6–2.4× less time than with the compiled chunk and 5.5–10×
+less than eager, float32 and float64 (``benchmarks/photocurrent.py --speed-only``).
 Differences from the torch path: a cone whose PDE activity changes too fast within a step has that step
 redone with its own substep count (the torch path redoes the step of every cone with the largest count), so
 each cone's result is independent of the others; exp is our own (a table and a polynomial on AVX2, 1.3 ulp;
