@@ -28,6 +28,7 @@
 #include <cstring>
 #include <limits>
 #include <type_traits>
+#include <utility>
 
 #if defined(__AVX2__) && defined(__FMA__)
 #include <immintrin.h>
@@ -222,9 +223,18 @@ struct Consts {
 template <typename T>
 using Mask = std::conditional_t<sizeof(T) == 8, int64_t, int32_t>;
 
-// One step of the cones [0, nb) of a block from cur to nxt (distinct arrays), x the rates over the step,
-// writing the currents to o. Sets flagged where some cone's PDE activity changed by more than max_change
-// (mc1 = 1 + max_change; never with mc1 = inf), negative where some rate is negative. SMALL_Z: the step's
+// The torch path's test |dP| > max_change min(P_new, P), division-free: one of P_new - (1 + mc) P and
+// P - (1 + mc) P_new is positive exactly when it holds, so the change is too fast where this is > 0
+// (mc1 = 1 + max_change; never with mc1 = inf).
+template <typename T>
+inline T pde_excess(T p_new, T p_old, T mc1) {
+  const T e1 = p_new - mc1 * p_old, e2 = p_old - mc1 * p_new;
+  return e1 > e2 ? e1 : e2;
+}
+
+// One step of the cones [0, nb) of a block from cur to nxt (distinct arrays; the currents are nxt[5]), x the
+// rates over the step. Sets flagged where some cone's PDE activity changed too fast (pde_excess > 0),
+// negative where some rate is negative. SMALL_Z: the step's
 // integral z = ∫P dt may fall below 1e-4, where (1 - e^{-z})/z is taken as 1 - z/2 (as the torch path; both
 // sides are computed, branch-free); without it the quotient is computed directly.
 template <typename T, bool SMALL_Z>
@@ -251,10 +261,7 @@ inline void step_block(const Consts<T>& c, int64_t nb, const T* __restrict__ xs,
     r1[j] = r * c.r_es + x * c.r_x;
     const T pn = x * c.p_x + c.p_0 + pold * c.p_ef + r * c.p_r;
     p1[j] = pn;
-    // the torch path's test |dP| > max_change min(P_new, P), division-free: one of P_new - (1 + mc) P
-    // and P - (1 + mc) P_new is positive exactly when it holds
-    const T e1 = pn - mc1 * pold, e2 = pold - mc1 * pn;
-    f |= -Mask<T>((e1 > e2 ? e1 : e2) > T(0));
+    f |= -Mask<T>(pde_excess(pn, pold, mc1) > T(0));
     neg |= -Mask<T>(x < T(0));
   }
   // ... e^{-z}, ...
@@ -312,10 +319,10 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t* next_block, int64_t n
   const T mc1 = max_change > 0 ? T(1) + T(max_change) : std::numeric_limits<T>::infinity();  // no check: inf
   const T inf = std::numeric_limits<T>::infinity(), max_state = std::numeric_limits<T>::max();
   Mask<T> invalid = 0;
-  for (int64_t i = 0;; ++i) {
+  for (int64_t taken = 0;; ++taken) {
     // the blocks in order, or (shared counter) the next block no thread has taken: threads that run slower
     // (a busy core) then take fewer blocks, and a block's result does not depend on which thread ran it
-    const int64_t blk = next_block ? __atomic_fetch_add(next_block, 1, __ATOMIC_RELAXED) : i;
+    const int64_t blk = next_block ? __atomic_fetch_add(next_block, 1, __ATOMIC_RELAXED) : taken;
     const int64_t c0 = c_begin + blk * BLOCK;
     if (c0 >= c_end) break;
     const int64_t nb = (c_end - c0) < BLOCK ? (c_end - c0) : BLOCK;
@@ -352,7 +359,7 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t* next_block, int64_t n
         int64_t n_redo = 0;
         for (int64_t j = 0; j < nb; ++j) {
           const T pn = nxt[1][j], pold = cur[1][j];
-          if (!(pn - mc1 * pold > T(0) || pold - mc1 * pn > T(0))) continue;
+          if (!(pde_excess(pn, pold, mc1) > T(0))) continue;
           const T lo = pn < pold ? pn : pold;
           const double change = double(pn > pold ? pn - pold : pold - pn) / double(lo);
           const double want = std::ceil(change / max_change);
@@ -379,9 +386,7 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t* next_block, int64_t n
           Mask<T> ignored = 0;
           for (int64_t sub = 0; sub < m; ++sub) {
             step_block<T, true>(cm, cnt, gx, ws, wn, inf, ignored, ignored);
-            T (*t)[BLOCK] = ws;
-            ws = wn;
-            wn = t;
+            std::swap(ws, wn);
           }
           for (int64_t i = 0; i < cnt; ++i) {
             const int64_t j = group[i];
@@ -390,9 +395,7 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t* next_block, int64_t n
         }
       }
       store_row(o, nxt[5], nb);
-      T (*tmp)[BLOCK] = cur;
-      cur = nxt;
-      nxt = tmp;
+      std::swap(cur, nxt);
     }
     for (int64_t j = 0; j < nb; ++j) invalid |= -Mask<T>(!(cur[0][j] <= max_state));  // NaN or inf rates
     for (int64_t j = 0; j < nb; ++j) cur[5][j] /= c1.neg_k;
