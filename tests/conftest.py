@@ -8,6 +8,25 @@ torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "reference-data" / "isetbio"
 
+#: Devices the ``device`` fixture runs on: the CPU always, CUDA where a GPU is present.
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``gpu`` (or parametrised on ``device="cuda"``) skip, saying why, where no GPU exists."""
+    if torch.cuda.is_available():
+        return
+    skip = pytest.mark.skip(reason="needs a CUDA GPU (none present)")
+    for item in items:
+        if "gpu" in item.keywords:
+            item.add_marker(skip)
+
+
+@pytest.fixture(params=[pytest.param(d, marks=[pytest.mark.gpu] if d == "cuda" else []) for d in DEVICES])
+def device(request):
+    """``torch.device`` to run on: ``cpu``, plus ``cuda`` when a GPU is present (those cases carry ``gpu``)."""
+    return torch.device(request.param)
+
 
 @pytest.fixture
 def shared_isetbio():
