@@ -3,9 +3,9 @@
 Workload: a step from darkness to each light level at t = 50 ms, 300 ms long. Error: max |I - I_ref| in
 percent of the dark current (86.15 pA) against scipy LSODA at rtol 1e-10 (restarted at each input step).
 Speed: 50,000 cones × 1 s at 1 kHz for the exponential method (steps, and a noise input that differs for
-every cone and step): eager, the torch.compile d 8-step chunk (the path ``compile=True`` takes when a
-gradient is needed) and the C++ kernel (``compile=True`` for CPU inference); whole ``forward`` calls, input
-checks included. torchdiffeq methods on 1,000 cones × 0.3 s
+every cone and step): ``backend="eager"``, ``backend="compile"`` (the torch.compile d 8-step chunk, the path
+for gradients and GPUs) and ``backend="native"`` (the C++ kernel, which ``backend="auto"`` picks for CPU
+inference); whole ``forward`` calls, input checks included. torchdiffeq methods on 1,000 cones × 0.3 s
 (they are far slower), extrapolated per cone-second.
 
 Run: ``.venv/bin/python benchmarks/photocurrent.py`` (about twelve minutes; ``--speed-only``: the speed table
@@ -20,10 +20,9 @@ import numpy as np
 import torch
 
 import retinatorch as rt
-from retinatorch.photocurrent.solvers import _chunk, _step, exponential_integrate
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "photocurrent"))
-from reference import reference_current  # noqa: E402
+from reference import reference_current
 
 DARK = 86.15125
 LEVELS = (0.0, 1e2, 1e4, 1e6, 1e7)
@@ -55,10 +54,11 @@ def main(speed_only=False):
         return speed()
     refs = {lv: reference_current(rt.photocurrent.FOVEAL, trace(lv), 1e-3) for lv in LEVELS}
     configs = [
-        ("exponential (adaptive substeps)", "exponential", 1e-3, {}),
-        ("exponential, C++ kernel (compile=True)", "exponential", 1e-3, {"compile": True}),
-        ("exponential, fixed 1 step", "exponential", 1e-3, {"max_pde_change": None}),
-        ("exponential, fixed 2 steps", "exponential", 1e-3, {"max_pde_change": None, "substeps": 2}),
+        ("exponential (adaptive substeps)", "exponential", 1e-3, {"backend": "eager"}),
+        ("exponential, C++ kernel (backend='native')", "exponential", 1e-3, {"backend": "native"}),
+        ("exponential, fixed 1 step", "exponential", 1e-3, {"max_pde_change": None, "backend": "eager"}),
+        ("exponential, fixed 2 steps", "exponential", 1e-3, {"max_pde_change": None, "substeps": 2,
+                                                             "backend": "eager"}),
         ("rk4", "rk4", 1e-3, {}),
         ("rk4", "rk4", 1e-4, {}),
         ("euler", "euler", 1e-4, {}),
@@ -95,20 +95,19 @@ def speed():
     print(f"(seconds per forward call, best / median of {REPEATS})")
     print("| level R*/s | dtype | eager s | torch.compile chunk s | C++ kernel s |")
     print("|---|---|---|---|---|")
-    native = rt.PhotocurrentODE(params="foveal", compile=True)
-    eager = rt.PhotocurrentODE(params="foveal")
-    chunk, step = torch.compile(_chunk, dynamic=False), torch.compile(_step, dynamic=False)
+    native = rt.PhotocurrentODE(params="foveal", backend="native")
+    eager = rt.PhotocurrentODE(params="foveal", backend="eager")
+    compiled = rt.PhotocurrentODE(params="foveal", backend="compile")
 
     def compiled_chunk(rate):
-        state0 = eager.rhs.steady_state(rate.new_zeros(1, 1)).expand(rate.shape[0], rate.shape[2], 5)
-        return exponential_integrate(eager.rhs, state0, rate, 1e-3, time_dim=1, chunk_fn=chunk, step_fn=step,
-                                     check_rates=True)
+        return compiled(rate, dt_s=1e-3, initial="dark")
 
     for dtype in (torch.float32, torch.float64):
         warm = torch.zeros(1, 40, 50_000, dtype=dtype)       # compiles the 8-step chunk ...
         warm[:, 10:] = 1e7                                    # ... and the onset redo step
         with torch.no_grad():
             compiled_chunk(warm)
+            native(warm, dt_s=1e-3, initial="dark")          # builds (or loads) the kernel
         noise = torch.Generator().manual_seed(0)
         for lv in (0.0, 1e2, 1e4, 1e6, 1e7, "noise"):
             rate = torch.zeros(1, 1000, 50_000, dtype=dtype)
@@ -135,14 +134,14 @@ def tradeoff(refs):
     print("| level R*/s | exponential s | err % | dopri5 rtol 1e-6 s | err % | rk4 dt 1e-4 s | err % |")
     print("|---|---|---|---|---|---|---|")
     for lv in (1e2, 1e4, 1e6):
-        x = trace(lv)
         row = []
-        for method, dt, kw in (("exponential", 1e-3, {}), ("dopri5", 1e-3, {"rtol": 1e-6, "atol": 1e-9}),
-                               ("rk4", 1e-4, {})):
+        for method, dt, kw in (("exponential", 1e-3, {"backend": "eager"}),
+                               ("dopri5", 1e-3, {"rtol": 1e-6, "atol": 1e-9}), ("rk4", 1e-4, {})):
             xx = trace(lv, T=int(round(0.3 / dt)), onset=int(round(0.05 / dt)))
             out, t, ok = run(method, xx, dt, torch.float64, n=1000, **kw)
             step = int(round(1e-3 / dt))
-            err = np.abs(out[0, ::step, 0].numpy()[: len(refs[lv])] - refs[lv]).max() / DARK * 100 if ok else float("nan")
+            err = (np.abs(out[0, ::step, 0].numpy()[: len(refs[lv])] - refs[lv]).max() / DARK * 100 if ok
+                   else float("nan"))
             row += [t / (1000 * 0.3), err]
         print(f"| {lv:.0e} | {row[0]:.2e} | {row[1]:.3f} | {row[2]:.2e} | {row[3]:.3f} | {row[4]:.2e} | {row[5]:.3f} |")
 

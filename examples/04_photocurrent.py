@@ -1,11 +1,12 @@
 """Cone photocurrents to steps and flashes on several backgrounds, foveal vs peripheral parameters.
 
 Writes ``outputs/04_photocurrent.png`` and prints the time each method takes for the same stimuli
-(the exponential default, eager and with ``compile=True`` on 10,000 cones, vs torchdiffeq's rk4 at a 0.2 ms
-step). Runs in a few seconds on a CPU (plus a one-off build of the C++ kernel, ~5 s).
+(the exponential method on each backend: ``backend="eager"``, and ``"auto"``, which runs the C++ kernel for
+CPU inference where a compiler is found, on 10,000 cones; vs torchdiffeq's rk4 at a 0.2 ms step). Runs in a
+few seconds on a CPU (plus a one-off build of the C++ kernel, ~2 s).
 """
-from pathlib import Path
 import time
+from pathlib import Path
 
 import torch
 
@@ -30,22 +31,22 @@ def main():
     t_ms = torch.arange(steps.shape[1]) * dt * 1e3
     results = {}
     for params in ("foveal", "peripheral"):
-        for compiled in (False, True):
-            ode = rt.PhotocurrentODE(params=params, compile=compiled)
+        for backend in ("eager", "auto"):
+            ode = rt.PhotocurrentODE(params=params, backend=backend)
             t0 = time.perf_counter()
             results[params] = (ode(steps, dt_s=dt), ode(flashes, dt_s=dt))
-            print(f"{params:10s}: exponential method{' (compile=True)' if compiled else ''}, 2 x "
+            print(f"{params:10s}: exponential method, backend={backend!r} (ran {ode.backend_in_use}), 2 x "
                   f"{len(backgrounds)} cones x 1.5 s: {(time.perf_counter() - t0) * 1e3:.0f} ms")
-    # a population: 10,000 cones x 1 s, eager vs compile=True (the C++ kernel for inference; built once)
-    fast = rt.PhotocurrentODE(params="foveal", compile=True)
+    # a population: 10,000 cones x 1 s, eager vs auto (the C++ kernel for inference; built once per machine)
+    fast = rt.PhotocurrentODE(params="foveal")
     population = torch.logspace(1, 6, 10_000, dtype=torch.float64).repeat(1, 1000, 1)
     population[:, 300:] *= 3.0
     with torch.no_grad():
         timed = []
-        for layer in (rt.PhotocurrentODE(params="foveal"), fast):
+        for layer in (rt.PhotocurrentODE(params="foveal", backend="eager"), fast):
             t0 = time.perf_counter()
             timed.append((layer(population, dt_s=dt), time.perf_counter() - t0))
-    print(f"10,000 cones x 1 s: eager {timed[0][1] * 1e3:.0f} ms, compile=True {timed[1][1] * 1e3:.0f} ms; "
+    print(f"10,000 cones x 1 s: eager {timed[0][1] * 1e3:.0f} ms, {fast.backend_in_use} {timed[1][1] * 1e3:.0f} ms; "
           f"max difference {float((timed[0][0] - timed[1][0]).abs().max()):.1e} pA")
     x = steps[:, :400, :1]                          # the first 400 ms of the step on 1e2 R*/s
     t0 = time.perf_counter()

@@ -1,18 +1,124 @@
-"""retinatorch: differentiable, batched layers for the initial visual encoding (display -> photocurrent)."""
-from .spectral import (energy_to_quanta, luminance_cd_m2, quanta_to_energy, radiance_to_srgb, radiance_to_xyz,
-                       resample_spectra, srgb_decode, srgb_encode, wavelength_weights_nm, wavelengths_nm,
-                       xyz_to_linear_srgb)
-from .scene import Display, DisplayToSpectral, natural_display_negativity
-from . import datasets, scene
+"""retinatorch: differentiable, batched layers for the initial visual encoding (display -> photocurrent).
 
-__version__ = "0.1.0"
+The public names, in data-flow order: spectral core, scenes and displays, units, optics, cone mosaic,
+photocurrent, the composed front end and the training-time augmentations. ``retinatorch.evaluate`` (the
+batch-evaluation CLI, ``python -m retinatorch evaluate``) is imported on demand.
+
+To export a new name: import it in its stage's block below and add it to that stage's part of ``__all__``.
+"""
+
+from ._version import __version__
+
+# Input checks: the package-wide switch for the data-dependent checks
+from ._checks import input_checks, input_checks_enabled, set_input_checks
+
+# Spectral core and colorimetry
+from . import constants, spectral
+from .spectral import (
+    energy_to_quanta,
+    quanta_to_energy,
+    resample_spectra,
+    srgb_decode,
+    srgb_encode,
+    wavelength_weights_nm,
+    wavelengths_nm,
+)
+from . import colorimetry, datasets
+from .colorimetry import luminance_cd_m2, radiance_to_srgb, radiance_to_xyz, xyz_to_linear_srgb
+
+# Scenes and displays
+from . import scene
+from .scene import Display, DisplayToSpectral, natural_display_negativity
+
+# Units
+from . import units
 from .units import deg_to_mm, defocus_diopters_to_um, defocus_um_to_diopters, mm_to_deg
-from .optics import (WavefrontOptics, lca_diopters, lens_transmittance, macular_transmittance, nm_to_osa, osa_to_nm,
-                     sample_thibos_zernike, wavefront_psf, zernike_osa)
+
+# Optics
 from . import optics
-from .mosaic import ConeMosaic, ConeMosaicSampling, FixationalEyeMovements, MosaicToImage, cone_density_per_mm2
+from .optics import (
+    WavefrontOptics,
+    lca_diopters,
+    lens_transmittance,
+    macular_transmittance,
+    nm_to_osa,
+    osa_to_nm,
+    sample_thibos_zernike,
+    wavefront_psf,
+    zernike_osa,
+)
+
+# Cone mosaic
 from . import mosaic
-from .photocurrent import PhotocurrentLinear, PhotocurrentODE, PhotocurrentParams
+from .mosaic import ConeMosaic, ConeMosaicSampling, FixationalEyeMovements, MosaicToImage, cone_density_per_mm2
+
+# Photocurrent
 from . import photocurrent
+from .photocurrent import PhotocurrentLinear, PhotocurrentODE, PhotocurrentParams
+
+# Front end and augmentations
+from . import frontend
 from .frontend import FrontEnd
 from . import augmentation
+
+__all__ = [
+    "__version__",
+    # input checks
+    "input_checks",
+    "input_checks_enabled",
+    "set_input_checks",
+    # spectral core
+    "constants",
+    "datasets",
+    "spectral",
+    "colorimetry",
+    "energy_to_quanta",
+    "luminance_cd_m2",
+    "quanta_to_energy",
+    "radiance_to_srgb",
+    "radiance_to_xyz",
+    "resample_spectra",
+    "srgb_decode",
+    "srgb_encode",
+    "wavelength_weights_nm",
+    "wavelengths_nm",
+    "xyz_to_linear_srgb",
+    # scenes and displays
+    "scene",
+    "Display",
+    "DisplayToSpectral",
+    "natural_display_negativity",
+    # units
+    "units",
+    "deg_to_mm",
+    "defocus_diopters_to_um",
+    "defocus_um_to_diopters",
+    "mm_to_deg",
+    # optics
+    "optics",
+    "WavefrontOptics",
+    "lca_diopters",
+    "lens_transmittance",
+    "macular_transmittance",
+    "nm_to_osa",
+    "osa_to_nm",
+    "sample_thibos_zernike",
+    "wavefront_psf",
+    "zernike_osa",
+    # cone mosaic
+    "mosaic",
+    "ConeMosaic",
+    "ConeMosaicSampling",
+    "FixationalEyeMovements",
+    "MosaicToImage",
+    "cone_density_per_mm2",
+    # photocurrent
+    "photocurrent",
+    "PhotocurrentLinear",
+    "PhotocurrentODE",
+    "PhotocurrentParams",
+    # front end and augmentations
+    "frontend",
+    "FrontEnd",
+    "augmentation",
+]

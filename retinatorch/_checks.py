@@ -1,10 +1,64 @@
-"""Argument checks shared by every layer: each error names the argument, the expectation and the value."""
+"""Argument checks shared by every layer: each error names the argument, the expectation and the value.
+
+Checks of a tensor's *values* (finite, non-negative, in range) read the data, which on a GPU waits for
+it (a host synchronisation). They can be switched off, as kornia allows, with
+:func:`set_input_checks` / the :func:`input_checks` context manager / ``RETINATORCH_INPUT_CHECKS=0`` in the
+environment, and are skipped while ``torch.compile`` traces. Checks of types, shapes and arguments (no
+data read) always run.
+"""
 from __future__ import annotations
 
+import contextlib
 import math
+import os
 from typing import Sequence
 
 import torch
+
+__all__ = ["set_input_checks", "input_checks_enabled", "input_checks"]
+
+_INPUT_CHECKS = os.environ.get("RETINATORCH_INPUT_CHECKS", "1").strip().lower() not in ("0", "false", "off", "no")
+
+
+def set_input_checks(enabled: bool) -> None:
+    """Switch the data-dependent input checks (finite, non-negative, in range) on or off for the process.
+
+    Args:
+        enabled: True (the default state) runs them; False skips them, so no check waits for a GPU.
+
+    Example:
+        >>> import retinatorch as rt
+        >>> rt.set_input_checks(False); rt.input_checks_enabled()
+        False
+        >>> rt.set_input_checks(True)
+    """
+    global _INPUT_CHECKS
+    if not isinstance(enabled, bool):
+        raise TypeError(f"enabled must be a bool, got {type(enabled).__name__}")
+    _INPUT_CHECKS = enabled
+
+
+def input_checks_enabled() -> bool:
+    """Whether data-dependent input checks run now (switched on, and not inside ``torch.compile``)."""
+    return _INPUT_CHECKS and not torch.compiler.is_compiling()
+
+
+@contextlib.contextmanager
+def input_checks(enabled: bool):
+    """Context manager: data-dependent input checks on or off inside the block, restored after it.
+
+    Example:
+        >>> import retinatorch as rt
+        >>> with rt.input_checks(False):
+        ...     rt.input_checks_enabled()
+        False
+    """
+    previous = _INPUT_CHECKS
+    set_input_checks(enabled)
+    try:
+        yield
+    finally:
+        set_input_checks(previous)
 
 
 def as_tensor(x, name: str, *, dtype=None, device=None) -> torch.Tensor:
@@ -51,6 +105,8 @@ def _all_finite_within(x: torch.Tensor, lo: float, hi: float | None = None) -> b
 
 
 def check_finite(x: torch.Tensor, name: str) -> torch.Tensor:
+    if not input_checks_enabled():
+        return x
     if not _all_finite(x):
         n_nan = int(torch.isnan(x).sum())
         n_inf = int(torch.isinf(x).sum())
@@ -67,6 +123,8 @@ def check_ndim(x: torch.Tensor, name: str, ndim: int | Sequence[int], layout: st
 
 
 def check_nonnegative(x: torch.Tensor, name: str) -> torch.Tensor:
+    if not input_checks_enabled():
+        return x
     if x.numel() and float(x.detach().min()) < 0:
         raise ValueError(f"{name} must be >= 0, got minimum {float(x.min()):.6g}")
     return x
@@ -75,7 +133,7 @@ def check_nonnegative(x: torch.Tensor, name: str) -> torch.Tensor:
 def check_finite_within(x: torch.Tensor, name: str, lo: float, hi: float | None = None) -> torch.Tensor:
     """Finite and in ``[lo, hi]`` (``hi=None``: ``>= lo``), checked in one pass over a float tensor; the
     detailed messages of :func:`check_finite` / :func:`check_range` when it fails."""
-    if _all_finite_within(x, lo, hi):
+    if not input_checks_enabled() or _all_finite_within(x, lo, hi):
         return x
     ext = _extremes(x)
     check_finite(x, name)
@@ -85,6 +143,8 @@ def check_finite_within(x: torch.Tensor, name: str, lo: float, hi: float | None 
 
 
 def check_range(x: torch.Tensor, name: str, lo: float, hi: float) -> torch.Tensor:
+    if not input_checks_enabled():
+        return x
     ext = _extremes(x)
     if ext is not None and not (ext[0] >= lo and ext[1] <= hi):
         raise ValueError(f"{name} must lie in [{lo}, {hi}], got values in [{ext[0]:.6g}, {ext[1]:.6g}]")

@@ -6,33 +6,139 @@ drawn in one batched call from a ``torch.Generator``, and the parameters returne
 ``batch_prob`` is False pass through the augmentation's identity setting.
 
 - :class:`RandomEye`: random virtual eyes (Thibos mean and covariance) plus defocus and astigmatism ranges
-  -> per-sample PSFs in one batched call (``WavefrontOptics.psf_for``); radiance -> retinal irradiance.
+  -> per-sample PSFs in one batched call (``WavefrontOptics.psf_for``), applied with
+  ``WavefrontOptics.apply_psf``; radiance -> retinal irradiance.
 - :class:`RandomDisplay`: a random calibrated display per sample; RGB -> radiance.
 - :class:`RandomLuminance`: mean luminance log-uniform over a range; radiance -> radiance (photon noise at
   that level comes from a ``ConeMosaicSampling(noise="poisson")`` downstream).
 - :class:`RandomFixation`: a random mosaic placement per sample (uniform in a disk), or fixational
   eye-movement paths for videos; irradiance -> cone excitations.
+
+Each layer takes its defaults from a frozen dataclass (:class:`RandomEyeDefaults`, :class:`RandomDisplayDefaults`,
+:class:`RandomLuminanceDefaults`, :class:`RandomFixationDefaults`) passed as the first argument ``params``;
+a keyword argument left None comes from it, an explicit one overrides it.
+
+Devices: every random parameter is drawn on the layer's device (that of its buffers, sub-layers included)
+with the given generator, which must live on that device (``torch.Generator(device=...)``); the input must
+be on the layer's device too. ``params`` given by the caller may be anywhere: they are moved to the input's
+device.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
+from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 
 from . import _checks
+from .colorimetry import luminance_weights
 from .datasets import zernike as zdata
 from .mosaic import ConeMosaicSampling, FixationalEyeMovements
-from .optics import WavefrontOptics, sample_thibos_zernike
-from .optics.wavefront_optics import DEFAULTS as OPTICS_DEFAULTS, convolve_psf
+from .optics import WavefrontOptics, WavefrontOpticsDefaults, sample_thibos_zernike
 from .scene import Display, DisplayToSpectral
-from .spectral import luminance_cd_m2
 
-__all__ = ["RandomEye", "RandomDisplay", "RandomLuminance", "RandomFixation"]
+__all__ = ["RandomEye", "RandomDisplay", "RandomLuminance", "RandomFixation", "RandomEyeDefaults",
+           "RandomDisplayDefaults", "RandomLuminanceDefaults", "RandomFixationDefaults"]
+
+
+# ----- defaults (the only place they live) -----
+@dataclass(frozen=True)
+class RandomEyeDefaults:
+    """Every default of :class:`RandomEye`, in one place (the arguments are described there).
+
+    ``optics`` holds the defaults of the :class:`~retinatorch.WavefrontOptics` that carries the sampling plan;
+    its pupil and defocus fields are set by :class:`RandomEye` from the fields below.
+    """
+
+    pupil_diameter_mm: float = 3.0
+    pupil_range_mm: tuple | None = None
+    defocus_range_diopters: tuple = (-0.5, 0.5)
+    astigmatism_range_um: tuple = (-0.05, 0.05)
+    coefficient_clip_sd: float = 3.0
+    max_defocus_diopters: float | None = None
+    p: float = 1.0
+    same_on_batch: bool = False
+    optics: WavefrontOpticsDefaults = field(default_factory=WavefrontOpticsDefaults)
+
+
+@dataclass(frozen=True)
+class RandomDisplayDefaults:
+    """Every default of :class:`RandomDisplay`, in one place (the arguments are described there)."""
+
+    displays: tuple | None = None
+    mean_luminance_cd_m2: float | None = None
+    p: float = 1.0
+    same_on_batch: bool = False
+
+
+@dataclass(frozen=True)
+class RandomLuminanceDefaults:
+    """Every default of :class:`RandomLuminance`, in one place (the arguments are described there)."""
+
+    log10_range_cd_m2: tuple = (0.0, 3.0)
+    p: float = 1.0
+    same_on_batch: bool = False
+
+
+@dataclass(frozen=True)
+class RandomFixationDefaults:
+    """Every default of :class:`RandomFixation`, in one place (the arguments are described there)."""
+
+    max_offset_deg: float = 0.1
+    eye_movements: FixationalEyeMovements | None = None
+    sample_time_s: float = 0.001
+    p: float = 1.0
+    same_on_batch: bool = False
+
+
+def _resolve(params, cls, **given):
+    """``params`` (None: ``cls()``) with the keyword arguments that are not None put in; a wrong type raises."""
+    if params is None:
+        params = cls()
+    if not isinstance(params, cls):
+        raise TypeError(f"params must be a {cls.__name__} or None, got {type(params).__name__}")
+    return dataclasses.replace(params, **{k: v for k, v in given.items() if v is not None})
+
+
+def _same_device(a: torch.device, b: torch.device) -> bool:
+    """Whether two devices are the same (an unindexed device matches any index of its type)."""
+    a, b = torch.device(a), torch.device(b)
+    return a.type == b.type and (a.index is None or b.index is None or a.index == b.index)
+
+
+def _check_generator(generator, device, owner: str):
+    """Raise unless ``generator`` is None or a ``torch.Generator`` on ``device`` (that of ``owner``)."""
+    if generator is None:
+        return generator
+    if not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+    if not _same_device(generator.device, device):
+        raise ValueError(f"generator is on {generator.device} but {owner} is on {device}: pass "
+                         f"torch.Generator(device={str(torch.device(device).type)!r})")
+    return generator
+
+
+def _check_on(x: torch.Tensor, name: str, device, owner: str) -> torch.Tensor:
+    """Raise unless tensor ``x`` is on ``device`` (that of ``owner``)."""
+    if not _same_device(x.device, device):
+        raise ValueError(f"{name} is on {x.device} but {owner} is on {device}: move the input or the layer "
+                         f"(.to(device)) so they share a device")
+    return x
+
+
+def _param(params: dict, key: str, device, dtype=None) -> torch.Tensor:
+    """``params[key]`` as a tensor on ``device`` (and ``dtype``), with a clear error when it is missing."""
+    if key not in params:
+        raise ValueError(f"params must hold {key!r}, got keys {sorted(params)}")
+    return _checks.as_tensor(params[key], f"params[{key!r}]", dtype=dtype, device=device)
 
 
 class _Random(nn.Module):
-    def __init__(self, *, p: float = 1.0, same_on_batch: bool = False):
+    """Shared machinery: ``p``, ``same_on_batch``, the module's device, checked generators."""
+
+    def __init__(self, p: float, same_on_batch: bool):
         super().__init__()
         p = float(p)
         if not 0.0 <= p <= 1.0:
@@ -40,16 +146,34 @@ class _Random(nn.Module):
         self.p = p
         self.same_on_batch = bool(same_on_batch)
 
-    def _draw(self, batch_size: int, generator, fn):
+    def _device(self) -> torch.device:
+        """The device of this layer's buffers (its sub-layers' included), else of its parameters, else the CPU."""
+        for t in self.buffers():
+            return t.device
+        for t in self.parameters():
+            return t.device
+        return torch.device("cpu")
+
+    def _generator_device(self, generator) -> torch.device:
+        """This layer's device, after checking that ``generator`` lives there."""
+        device = self._device()
+        _check_generator(generator, device, type(self).__name__)
+        return device
+
+    def _draw(self, batch_size: int, fn):
         """Draw per-sample values with ``fn(n)`` (n = 1 and expanded when ``same_on_batch``)."""
         if self.same_on_batch:
             v = fn(1)
             return v.expand(batch_size, *v.shape[1:]).clone()
         return fn(batch_size)
 
-    def _batch_prob(self, batch_size: int, generator) -> torch.Tensor:
-        return self._draw(batch_size, generator,
-                          lambda n: torch.rand(n, generator=generator, dtype=torch.float64) < self.p)
+    def _batch_prob(self, batch_size: int, generator, device) -> torch.Tensor:
+        return self._draw(batch_size, lambda n: torch.rand(n, generator=generator, dtype=torch.float64,
+                                                           device=device) < self.p)
+
+    def _check_input(self, x: torch.Tensor, name: str) -> torch.Tensor:
+        _checks.check_tensor(x, name)
+        return _check_on(x, name, self._device(), type(self).__name__)
 
     def generate_parameters(self, batch_size: int, generator=None) -> dict:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -59,7 +183,8 @@ class _Random(nn.Module):
 
     def forward(self, x: torch.Tensor, *, generator: torch.Generator | None = None, params: dict | None = None,
                 return_params: bool = False):
-        _checks.check_tensor(x, "input")
+        self._check_input(x, "input")
+        self._generator_device(generator)
         if params is None:
             params = self.generate_parameters(x.shape[0], generator)
         out = self.apply(x, params)
@@ -67,128 +192,208 @@ class _Random(nn.Module):
 
 
 class RandomEye(_Random):
-    """Random virtual eyes: radiance ``(B, L, H, W)`` -> retinal irradiance ``(B, L, H, W)``, one PSF per sample.
+    r"""Random virtual eyes: radiance ``(B, L, H, W)`` -> retinal irradiance ``(B, L, H, W)``, one PSF per sample.
+
+    Each eye's pixel-grid PSFs come from :meth:`WavefrontOptics.psf_for` of :attr:`optics` (one batched call)
+    and are applied with :meth:`WavefrontOptics.apply_psf`, so the irradiance is
+
+    .. math:: E_b = \frac{\pi}{1 + 4 N_b^2}\, T_\text{lens}(\lambda)\,(L_b \circledast \mathrm{PSF}_b),
+              \qquad N_b = f / p_b.
 
     Args:
+        params: a :class:`RandomEyeDefaults` (None: the defaults) holding the defaults of the arguments below.
         wavelengths_nm, pixel_size_deg: as :class:`WavefrontOptics`.
         pupil_diameter_mm: a Thibos measurement pupil (3.0, 4.5, 6.0 or 7.5 mm), over which the virtual
             eyes' coefficients are defined.
         pupil_range_mm: ``(low, high)`` (``high <= pupil_diameter_mm``): each eye's calculation pupil is drawn
             uniformly in it; the PSF is stopped down on one shared grid and the retinal irradiance scales
             with the pupil area (π/(1 + 4N²), N = f/p). None: every eye at ``pupil_diameter_mm``.
-        defocus_range_diopters: uniform extra defocus.
-        astigmatism_range_um: uniform offsets of both astigmatism terms (OSA j = 3 and 5), µm.
+        defocus_range_diopters: ``(low, high)`` uniform extra defocus, diopters.
+        astigmatism_range_um: ``(low, high)`` uniform offsets of both astigmatism terms (OSA j = 3 and 5), µm.
         coefficient_clip_sd: virtual-eye coefficients are clipped to the mean ± this many s.d., which
             bounds the blur the sampling plan was sized for.
-        max_defocus_diopters: the largest |defocus| the sampling plan must hold (default: the range's); raise it
+        max_defocus_diopters: the largest |defocus| the sampling plan must hold (None: the range's); raise it
             when a learnable defocus offset is added to the drawn ``defocus_diopters`` (see
             ``examples/06_train_through_front_end.py``).
-        optics_kwargs: passed to the :class:`WavefrontOptics` that holds the sampling plan
-            (``psf_radius_factor`` trades support for speed, ``allow_negative_radiance``, ...).
         p, same_on_batch: as kornia. The identity eye is the Thibos mean (ISETBio's standard human at
             3 mm) without extra defocus, at the largest pupil (``pupil_range_mm[1]``, else
             ``pupil_diameter_mm``).
+        **optics_kwargs: passed to the :class:`WavefrontOptics` that holds the sampling plan
+            (``psf_radius_factor`` trades support for speed, ``allow_negative_radiance``, ...); they override
+            ``params.optics``.
 
-    Parameters: ``zernike_um (B, J)``, ``defocus_diopters (B,)``, ``pupil_diameter_mm (B,)``, ``batch_prob (B,)``.
+    Parameters (returned with ``return_params``): ``zernike_um (B, J)``, ``defocus_diopters (B,)``,
+    ``pupil_diameter_mm (B,)``, ``batch_prob (B,)``, float64 (bool) on this layer's device.
+
+    Shape:
+        ``(B, L, H, W)`` photons/(s·sr·m²·nm) -> ``(B, L, H, W)`` photons/(s·m²·nm).
+
+    Raises:
+        TypeError: ``params`` is not a :class:`RandomEyeDefaults`.
+        ValueError: a pupil that is not a Thibos pupil, a bad pupil range or ``max_defocus_diopters``; in
+            ``forward``, a generator or input on another device than the layer.
+
+    Example:
+        >>> import torch, retinatorch as rt
+        >>> eye = RandomEye(wavelengths_nm=rt.wavelengths_nm(450, 650, 100), pixel_size_deg=2 / 60)
+        >>> x = torch.ones(2, 3, 16, 16, dtype=torch.float64)
+        >>> y, params = eye(x, generator=torch.Generator().manual_seed(0), return_params=True)
+        >>> y.shape, params["zernike_um"].shape
+        (torch.Size([2, 3, 16, 16]), torch.Size([2, 15]))
     """
 
-    def __init__(self, *, wavelengths_nm, pixel_size_deg: float, pupil_diameter_mm: float = 3.0,
-                 pupil_range_mm=None, defocus_range_diopters=(-0.5, 0.5), astigmatism_range_um=(-0.05, 0.05),
-                 coefficient_clip_sd: float = 3.0, max_defocus_diopters: float | None = None, p: float = 1.0,
-                 same_on_batch: bool = False, **optics_kwargs):
-        super().__init__(p=p, same_on_batch=same_on_batch)
-        pupil = float(pupil_diameter_mm)
+    def __init__(self, params: RandomEyeDefaults | None = None, *, wavelengths_nm, pixel_size_deg: float,
+                 pupil_diameter_mm: float | None = None, pupil_range_mm=None, defocus_range_diopters=None,
+                 astigmatism_range_um=None, coefficient_clip_sd: float | None = None,
+                 max_defocus_diopters: float | None = None, p: float | None = None, same_on_batch: bool | None = None,
+                 **optics_kwargs):
+        params = _resolve(params, RandomEyeDefaults, pupil_diameter_mm=pupil_diameter_mm,
+                          pupil_range_mm=pupil_range_mm, defocus_range_diopters=defocus_range_diopters,
+                          astigmatism_range_um=astigmatism_range_um, coefficient_clip_sd=coefficient_clip_sd,
+                          max_defocus_diopters=max_defocus_diopters, p=p, same_on_batch=same_on_batch)
+        super().__init__(params.p, params.same_on_batch)
+        self.params = params
+        pupil = float(params.pupil_diameter_mm)
         if pupil not in zdata.THIBOS_PUPILS_MM:
             raise ValueError(f"pupil_diameter_mm must be a Thibos measurement pupil {zdata.THIBOS_PUPILS_MM}, "
-                             f"got {pupil_diameter_mm}")
-        if pupil_range_mm is None:
+                             f"got {params.pupil_diameter_mm}")
+        if params.pupil_range_mm is None:
             self.pupil_range = None
             calc = pupil
         else:
-            lo, hi = (float(v) for v in pupil_range_mm)
+            lo, hi = (float(v) for v in params.pupil_range_mm)
             if not (math.isfinite(lo) and 0 < lo <= hi <= pupil):
                 raise ValueError(f"pupil_range_mm must be (low, high) with 0 < low <= high <= pupil_diameter_mm "
-                                 f"({pupil}), got {pupil_range_mm}")
+                                 f"({pupil}), got {params.pupil_range_mm}")
             self.pupil_range = (lo, hi)
             calc = hi
-        self.defocus_range = tuple(float(v) for v in defocus_range_diopters)
-        self.astigmatism_range = tuple(float(v) for v in astigmatism_range_um)
+        self.defocus_range = _range(params.defocus_range_diopters, "defocus_range_diopters")
+        self.astigmatism_range = _range(params.astigmatism_range_um, "astigmatism_range_um")
+        clip_sd = float(params.coefficient_clip_sd)
+        if not (math.isfinite(clip_sd) and clip_sd >= 0):
+            raise ValueError(f"coefficient_clip_sd must be finite and >= 0, got {params.coefficient_clip_sd}")
         mean, sd = zdata.thibos_mean(pupil), zdata.thibos_covariance(pupil).diagonal().sqrt()
         self.register_buffer("mean_um", mean)
-        self.register_buffer("clip_lo", mean - coefficient_clip_sd * sd)
-        self.register_buffer("clip_hi", mean + coefficient_clip_sd * sd)
+        self.register_buffer("clip_lo", mean - clip_sd * sd)
+        self.register_buffer("clip_hi", mean + clip_sd * sd)
         # the sampling plan is sized for the worst eye the ranges and the clip allow: the largest pupil's
         # geometric blur plus the smallest pupil's diffraction margin (the radius factor is in λ/p of the
         # layer's own, largest, pupil)
-        worst = mean + coefficient_clip_sd * sd
+        worst = mean + clip_sd * sd
         worst[[3, 5]] += max(abs(v) for v in self.astigmatism_range)
         max_defocus = max(abs(v) for v in self.defocus_range)
-        if max_defocus_diopters is not None:
-            if not math.isfinite(float(max_defocus_diopters)) or float(max_defocus_diopters) < max_defocus:
+        if params.max_defocus_diopters is not None:
+            m = float(params.max_defocus_diopters)
+            if not math.isfinite(m) or m < max_defocus:
                 raise ValueError(f"max_defocus_diopters must be >= the defocus range's largest magnitude "
-                                 f"({max_defocus}), got {max_defocus_diopters}")
-            max_defocus = float(max_defocus_diopters)
-        factor = optics_kwargs.pop("psf_radius_factor", OPTICS_DEFAULTS.psf_radius_factor)
+                                 f"({max_defocus}), got {params.max_defocus_diopters}")
+            max_defocus = m
+        factor = optics_kwargs.pop("psf_radius_factor", None)
+        factor = params.optics.psf_radius_factor if factor is None else float(factor)
         if self.pupil_range is not None:
             factor = factor * self.pupil_range[1] / self.pupil_range[0]
-        self.optics = WavefrontOptics(wavelengths_nm=wavelengths_nm, pixel_size_deg=pixel_size_deg, zernike_um=worst,
-                                      measured_pupil_diameter_mm=pupil, pupil_diameter_mm=calc,
-                                      defocus_diopters=max_defocus,
-                                      psf_radius_factor=factor, **optics_kwargs)
+        #: the optics holding the sampling plan (built for the worst eye allowed); its buffers set the device
+        self.optics = WavefrontOptics(params.optics, wavelengths_nm=wavelengths_nm, pixel_size_deg=pixel_size_deg,
+                                      zernike_um=worst, measured_pupil_diameter_mm=pupil, pupil_diameter_mm=calc,
+                                      defocus_diopters=max_defocus, psf_radius_factor=factor, **optics_kwargs)
 
-    def generate_parameters(self, batch_size: int, generator=None) -> dict:
+    def generate_parameters(self, batch_size: int, generator: torch.Generator | None = None) -> dict:
+        """Per-sample eyes, drawn on this layer's device with ``generator`` (which must live there).
+
+        Returns:
+            ``{"zernike_um": (B, J), "defocus_diopters": (B,), "pupil_diameter_mm": (B,), "batch_prob": (B,)}``.
+        """
+        dev = self._generator_device(generator)
+        f64 = dict(dtype=torch.float64, device=dev)
         pupil = self.optics.measured_pupil_diameter_mm
-        z = self._draw(batch_size, generator, lambda n: sample_thibos_zernike(n, pupil, generator=generator))
-        z = torch.maximum(torch.minimum(z, self.clip_hi), self.clip_lo)
+        z = self._draw(batch_size, lambda n: sample_thibos_zernike(n, pupil, generator=generator, device=dev))
+        z = torch.maximum(torch.minimum(z, self.clip_hi.to(torch.float64)), self.clip_lo.to(torch.float64))
         lo, hi = self.astigmatism_range
-        astig = self._draw(batch_size, generator,
-                           lambda n: lo + (hi - lo) * torch.rand(n, 2, generator=generator, dtype=torch.float64))
+        astig = self._draw(batch_size, lambda n: lo + (hi - lo) * torch.rand(n, 2, generator=generator, **f64))
         z[:, 3] += astig[:, 0]
         z[:, 5] += astig[:, 1]
         lo, hi = self.defocus_range
-        d = self._draw(batch_size, generator,
-                       lambda n: lo + (hi - lo) * torch.rand(n, generator=generator, dtype=torch.float64))
+        d = self._draw(batch_size, lambda n: lo + (hi - lo) * torch.rand(n, generator=generator, **f64))
         calc = self.optics.pupil_diameter_mm
         if self.pupil_range is None:
-            pupils = torch.full((batch_size,), calc, dtype=torch.float64)
+            pupils = torch.full((batch_size,), calc, **f64)
         else:
             lo, hi = self.pupil_range
-            pupils = self._draw(batch_size, generator,
-                                lambda n: lo + (hi - lo) * torch.rand(n, generator=generator, dtype=torch.float64))
-        keep = self._batch_prob(batch_size, generator)
-        z = torch.where(keep[:, None], z, self.mean_um[None])
+            pupils = self._draw(batch_size, lambda n: lo + (hi - lo) * torch.rand(n, generator=generator, **f64))
+        keep = self._batch_prob(batch_size, generator, dev)
+        z = torch.where(keep[:, None], z, self.mean_um.to(torch.float64)[None])
         d = torch.where(keep, d, torch.zeros_like(d))
         pupils = torch.where(keep, pupils, torch.full_like(pupils, calc))
         return {"zernike_um": z, "defocus_diopters": d, "pupil_diameter_mm": pupils, "batch_prob": keep}
 
     def apply(self, radiance: torch.Tensor, params: dict) -> torch.Tensor:
+        """Retinal irradiance of ``radiance`` through the eyes in ``params`` (from :meth:`generate_parameters`).
+
+        Equal to ``optics.apply_psf(radiance, optics.psf_for(zernike_um, defocus_diopters=...,
+        pupil_diameter_mm=...), pupil_diameter_mm=...)`` (the pupils are left out when none is below the
+        layer's calculation pupil, which is then the plain :class:`WavefrontOptics` forward).
+        """
+        self._check_input(radiance, "radiance")
+        _checks.check_ndim(radiance, "radiance", 4, "(B, L, H, W)")
         o = self.optics
-        o._check_input(radiance)
+        dev = radiance.device
+        z = _param(params, "zernike_um", dev, torch.float64)
+        d = _param(params, "defocus_diopters", dev, torch.float64)
+        if z.ndim != 2 or z.shape[0] != radiance.shape[0]:
+            raise ValueError(f"params['zernike_um'] must be (B, J) with B = {radiance.shape[0]} (the radiance batch), "
+                             f"got shape {tuple(z.shape)}")
         pupils = params.get("pupil_diameter_mm")
-        stop_down = pupils is not None and bool((pupils < o.pupil_diameter_mm).any())
-        psf = o.psf_for(params["zernike_um"], defocus_diopters=params["defocus_diopters"],
-                        pupil_diameter_mm=pupils if stop_down else None, dtype=radiance.dtype)
-        out = convolve_psf(radiance, psf, padding=o.padding)
-        factor = o.irradiance_factor(pupils if stop_down else None)
-        scale = (torch.as_tensor(factor, dtype=torch.float64).reshape(-1, 1) * o.lens_transmittance()[None])
-        return out * scale.to(device=radiance.device, dtype=radiance.dtype)[..., None, None]
+        if pupils is not None:
+            pupils = _param(params, "pupil_diameter_mm", dev, torch.float64)
+            if not bool((pupils < o.pupil_diameter_mm).any()):
+                pupils = None
+        psf = o.psf_for(z, defocus_diopters=d, pupil_diameter_mm=pupils, dtype=radiance.dtype)
+        return o.apply_psf(radiance, psf, pupil_diameter_mm=pupils)
+
+
+def _range(value, name: str) -> tuple:
+    """``(low, high)`` floats, finite with low <= high."""
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"{name} must be (low, high) numbers, got {value!r}") from e
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+        raise ValueError(f"{name} must be (low, high) with low <= high, got {value!r}")
+    return lo, hi
 
 
 class RandomDisplay(_Random):
     """A random calibrated display per sample: RGB ``(B, 3, H, W)`` -> radiance ``(B, L, H, W)``.
 
     Args:
+        params: a :class:`RandomDisplayDefaults` (None: the defaults) holding the defaults of the arguments below.
         wavelengths_nm: output grid (inside every display's range: 400–700 nm suits all).
-        displays: names to draw from (default: every 3-primary display shipped, and ``"natural"``); the
+        displays: names to draw from (None: every 3-primary display shipped, and ``"natural"``); the
             first is the identity display.
         mean_luminance_cd_m2: scale each image to this mean luminance (None: the display's own levels).
+        p, same_on_batch: as kornia.
 
-    Parameters: ``display_index (B,)`` into ``displays``, ``batch_prob (B,)``.
+    Parameters (returned with ``return_params``): ``display_index (B,)`` (int64) into ``displays``,
+    ``batch_prob (B,)``, on this layer's device.
+
+    Shape:
+        ``(B, 3, H, W)`` digital values in [0, 1] -> ``(B, L, H, W)`` photons/(s·sr·m²·nm).
+
+    Example:
+        >>> import torch, retinatorch as rt
+        >>> aug = RandomDisplay(wavelengths_nm=rt.wavelengths_nm(400, 700, 50), displays=["LCD-Apple", "OLED-Sony"])
+        >>> aug(torch.rand(2, 3, 8, 8), generator=torch.Generator().manual_seed(0)).shape
+        torch.Size([2, 7, 8, 8])
     """
 
-    def __init__(self, *, wavelengths_nm, displays=None, mean_luminance_cd_m2: float | None = None,
-                 p: float = 1.0, same_on_batch: bool = False):
-        super().__init__(p=p, same_on_batch=same_on_batch)
+    def __init__(self, params: RandomDisplayDefaults | None = None, *, wavelengths_nm, displays=None,
+                 mean_luminance_cd_m2: float | None = None, p: float | None = None,
+                 same_on_batch: bool | None = None):
+        params = _resolve(params, RandomDisplayDefaults, displays=None if displays is None else tuple(displays),
+                          mean_luminance_cd_m2=mean_luminance_cd_m2, p=p, same_on_batch=same_on_batch)
+        super().__init__(params.p, params.same_on_batch)
+        self.params = params
+        displays = params.displays
         if displays is None:
             displays = ["natural"] + [n for n in Display.available()
                                       if n != "natural" and Display.load(n).n_primaries == 3]
@@ -196,59 +401,109 @@ class RandomDisplay(_Random):
         if not self.displays:
             raise ValueError("displays must name at least one display")
         self.layers = nn.ModuleList([DisplayToSpectral(n, wavelengths_nm=wavelengths_nm,
-                                                       mean_luminance_cd_m2=mean_luminance_cd_m2)
+                                                       mean_luminance_cd_m2=params.mean_luminance_cd_m2)
                                      for n in self.displays])
         for name, layer in zip(self.displays, self.layers):
             if layer.n_primaries != 3:
                 raise ValueError(f"display {name!r} has {layer.n_primaries} primaries; RandomDisplay takes RGB")
 
-    def generate_parameters(self, batch_size: int, generator=None) -> dict:
-        idx = self._draw(batch_size, generator, lambda n: torch.randint(len(self.displays), (n,), generator=generator))
-        keep = self._batch_prob(batch_size, generator)
+    def generate_parameters(self, batch_size: int, generator: torch.Generator | None = None) -> dict:
+        """Per-sample display indices, drawn on this layer's device with ``generator`` (which must live there)."""
+        dev = self._generator_device(generator)
+        idx = self._draw(batch_size, lambda n: torch.randint(len(self.displays), (n,), generator=generator,
+                                                             device=dev))
+        keep = self._batch_prob(batch_size, generator, dev)
         return {"display_index": torch.where(keep, idx, torch.zeros_like(idx)), "batch_prob": keep}
 
     def apply(self, rgb: torch.Tensor, params: dict) -> torch.Tensor:
-        idx = params["display_index"]
+        """Radiance of each image on its display ``params["display_index"]``."""
+        self._check_input(rgb, "rgb")
+        idx = _param(params, "display_index", rgb.device, torch.long)
+        if idx.shape != rgb.shape[:1]:
+            raise ValueError(f"params['display_index'] must be (B,) with B = {rgb.shape[0]}, got shape "
+                             f"{tuple(idx.shape)}")
         out = None
         for k in torch.unique(idx).tolist():
+            if not 0 <= k < len(self.layers):
+                raise ValueError(f"params['display_index'] must lie in 0..{len(self.layers) - 1}, got {k}")
             sel = torch.nonzero(idx == k).flatten()
             rad = self.layers[k](rgb[sel])
             if out is None:
-                out = rgb.new_zeros((rgb.shape[0],) + rad.shape[1:])
-            out = out.index_copy(0, sel.to(out.device), rad)
+                out = rad.new_zeros((rgb.shape[0],) + rad.shape[1:])
+            out = out.index_copy(0, sel, rad)
         return out
 
 
 class RandomLuminance(_Random):
-    """Mean luminance drawn log-uniformly: radiance ``(B, L, H, W)`` rescaled per image.
+    r"""Mean luminance drawn log-uniformly: radiance ``(B, L, H, W)`` rescaled per image.
 
-    Parameters: ``mean_luminance_cd_m2 (B,)`` (NaN where not applied), ``batch_prob (B,)``.
+    .. math:: \log_{10} Y_b \sim U(\text{low}, \text{high}), \qquad
+              x_b \mapsto x_b\, Y_b / \overline{Y}(x_b), \qquad Y(x) = \sum_\lambda w(\lambda)\, x(\lambda)
+
+    with the luminance weights :math:`w` of :func:`retinatorch.colorimetry.luminance_weights` (buffer
+    ``luminance_weights``, cd/m² per photons/(s·sr·m²·nm)).
+
+    Args:
+        params: a :class:`RandomLuminanceDefaults` (None: the defaults) holding the defaults of the arguments
+            below.
+        wavelengths_nm: ``(L,)`` wavelengths of the radiance, nm (360–830 nm).
+        log10_range_cd_m2: ``(low, high)`` of log10 of the mean luminance, cd/m².
+        p, same_on_batch: as kornia (the identity leaves the image as it is).
+
+    Parameters (returned with ``return_params``): ``mean_luminance_cd_m2 (B,)`` (NaN where not applied),
+    ``batch_prob (B,)``, on this layer's device.
+
+    Shape:
+        ``(B, L, H, W)`` photons/(s·sr·m²·nm) -> same.
+
+    Example:
+        >>> import torch, retinatorch as rt
+        >>> aug = RandomLuminance(wavelengths_nm=rt.wavelengths_nm(400, 700, 50), log10_range_cd_m2=(2.0, 2.0))
+        >>> y = aug(torch.full((1, 7, 4, 4), 1e15, dtype=torch.float64))
+        >>> round(float(rt.luminance_cd_m2(y, aug.wavelengths_nm).mean()), 6)
+        100.0
     """
 
-    def __init__(self, *, wavelengths_nm, log10_range_cd_m2=(0.0, 3.0), p: float = 1.0, same_on_batch: bool = False):
-        super().__init__(p=p, same_on_batch=same_on_batch)
-        self.register_buffer("wavelengths_nm", _checks.as_tensor(wavelengths_nm, "wavelengths_nm", dtype=torch.float64))
-        lo, hi = (float(v) for v in log10_range_cd_m2)
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
-            raise ValueError(f"log10_range_cd_m2 must be (low, high) with low <= high, got {log10_range_cd_m2}")
-        self.log10_range = (lo, hi)
+    def __init__(self, params: RandomLuminanceDefaults | None = None, *, wavelengths_nm, log10_range_cd_m2=None,
+                 p: float | None = None, same_on_batch: bool | None = None):
+        params = _resolve(params, RandomLuminanceDefaults, log10_range_cd_m2=log10_range_cd_m2, p=p,
+                          same_on_batch=same_on_batch)
+        super().__init__(params.p, params.same_on_batch)
+        self.params = params
+        wl = _checks.as_tensor(wavelengths_nm, "wavelengths_nm", dtype=torch.float64).clone()   # never the caller's
+        self.register_buffer("wavelengths_nm", wl)
+        self.register_buffer("luminance_weights", luminance_weights(wl))
+        self.log10_range = _range(params.log10_range_cd_m2, "log10_range_cd_m2")
 
-    def generate_parameters(self, batch_size: int, generator=None) -> dict:
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # retinatorch 0.1 kept no luminance weights: they follow from the saved wavelengths
+        key = prefix + "luminance_weights"
+        if key not in state_dict and prefix + "wavelengths_nm" in state_dict:
+            state_dict[key] = luminance_weights(state_dict[prefix + "wavelengths_nm"].to(torch.float64))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def generate_parameters(self, batch_size: int, generator: torch.Generator | None = None) -> dict:
+        """Per-sample mean luminances, drawn on this layer's device with ``generator`` (which must live there)."""
+        dev = self._generator_device(generator)
         lo, hi = self.log10_range
-        u = self._draw(batch_size, generator,
-                       lambda n: lo + (hi - lo) * torch.rand(n, generator=generator, dtype=torch.float64))
-        keep = self._batch_prob(batch_size, generator)
+        u = self._draw(batch_size, lambda n: lo + (hi - lo) * torch.rand(n, generator=generator,
+                                                                          dtype=torch.float64, device=dev))
+        keep = self._batch_prob(batch_size, generator, dev)
         return {"mean_luminance_cd_m2": torch.where(keep, 10.0 ** u, torch.full_like(u, float("nan"))),
                 "batch_prob": keep}
 
     def apply(self, radiance: torch.Tensor, params: dict) -> torch.Tensor:
-        target = params["mean_luminance_cd_m2"].to(radiance.dtype)
-        mean_y = luminance_cd_m2(radiance, self.wavelengths_nm).mean(dim=(-2, -1))
-        keep = params["batch_prob"].to(radiance.device)
-        if bool(((mean_y <= 0) & keep).any()):
+        """``radiance`` scaled per image to ``params["mean_luminance_cd_m2"]`` where ``params["batch_prob"]``."""
+        self._check_input(radiance, "radiance")
+        _checks.check_ndim(radiance, "radiance", 4, f"(B, {self.luminance_weights.numel()}, H, W)")
+        dev, dt = radiance.device, radiance.dtype
+        target = _param(params, "mean_luminance_cd_m2", dev, dt)
+        keep = _param(params, "batch_prob", dev, torch.bool)
+        w = self.luminance_weights.to(device=dev, dtype=dt)
+        mean_y = torch.tensordot(radiance.mean(dim=(-2, -1)), w, dims=([1], [0]))          # (B,) cd/m²
+        if _checks.input_checks_enabled() and bool(((mean_y <= 0) & keep).any()):
             raise ValueError("images with zero mean luminance cannot be scaled to a mean luminance")
-        scale = torch.where(keep, target / mean_y.clamp(min=torch.finfo(radiance.dtype).tiny),
-                            torch.ones_like(mean_y))
+        scale = torch.where(keep, target / mean_y.clamp(min=torch.finfo(dt).tiny), torch.ones_like(mean_y))
         return radiance * scale.reshape(-1, 1, 1, 1)
 
 
@@ -258,49 +513,104 @@ class RandomFixation(_Random):
     :class:`FixationalEyeMovements`) get a drift/microsaccade path per sample at ``sample_time_s`` steps,
     offset like a still image.
 
-    Parameters: ``offset_deg (B, 2)``, ``path_deg (B, T, 2)`` for videos, ``batch_prob (B,)``.
+    Args:
+        sampler: the :class:`ConeMosaicSampling` that samples the irradiance (its buffers set the device).
+        params: a :class:`RandomFixationDefaults` (None: the defaults) holding the defaults of the arguments
+            below.
+        max_offset_deg: radius of the disk of offsets, degrees.
+        eye_movements: paths for videos (None: videos are offset only).
+        sample_time_s: time between video frames, s (a whole number of ``eye_movements.step_s``).
+        p, same_on_batch: as kornia (the identity is the sampler at its own placement).
+
+    Noise: a noisy sampler (``noise != "none"``) draws its noise from a generator seeded by the first draw
+    from ``generator`` (before the parameters), so one seed gives one output, noise included, and
+    ``forward(x, params=p, generator=<same seed>)`` replays ``p``'s output exactly. Without a generator the
+    noise comes from torch's default generator.
+
+    Parameters (returned with ``return_params``): ``offset_deg (B, 2)``, ``path_deg (B, T, 2)`` for videos,
+    ``batch_prob (B,)``, float64 (bool) on the sampler's device.
+
+    Shape:
+        ``(B, L, H, W)`` -> ``(B, N)``; ``(B, T, L, H, W)`` -> ``(B, T, N)``.
+
+    Example:
+        >>> import torch, retinatorch as rt
+        >>> wl = rt.wavelengths_nm(400, 700, 100)
+        >>> m = rt.ConeMosaic.generate(size_deg=0.1, center_deg=(1.0, 0.0))
+        >>> s = rt.ConeMosaicSampling(m, wavelengths_nm=wl, pixel_size_deg=1 / 60, image_size=(20, 20))
+        >>> aug = RandomFixation(s, max_offset_deg=0.05)
+        >>> aug(torch.ones(2, 4, 20, 20), generator=torch.Generator().manual_seed(0)).shape == (2, m.n_cones)
+        True
     """
 
-    def __init__(self, sampler: ConeMosaicSampling, *, max_offset_deg: float = 0.1,
-                 eye_movements: FixationalEyeMovements | None = None, sample_time_s: float = 0.001,
-                 p: float = 1.0, same_on_batch: bool = False):
-        super().__init__(p=p, same_on_batch=same_on_batch)
+    def __init__(self, sampler: ConeMosaicSampling, params: RandomFixationDefaults | None = None, *,
+                 max_offset_deg: float | None = None, eye_movements: FixationalEyeMovements | None = None,
+                 sample_time_s: float | None = None, p: float | None = None, same_on_batch: bool | None = None):
+        params = _resolve(params, RandomFixationDefaults, max_offset_deg=max_offset_deg, eye_movements=eye_movements,
+                          sample_time_s=sample_time_s, p=p, same_on_batch=same_on_batch)
+        super().__init__(params.p, params.same_on_batch)
         if not isinstance(sampler, ConeMosaicSampling):
             raise TypeError(f"sampler must be a ConeMosaicSampling, got {type(sampler).__name__}")
+        if params.eye_movements is not None and not isinstance(params.eye_movements, FixationalEyeMovements):
+            raise TypeError(f"eye_movements must be a FixationalEyeMovements or None, got "
+                            f"{type(params.eye_movements).__name__}")
+        self.params = params
         self.sampler = sampler
-        self.max_offset_deg = float(max_offset_deg)
-        if self.max_offset_deg < 0:
-            raise ValueError(f"max_offset_deg must be >= 0, got {max_offset_deg}")
-        self.eye_movements = eye_movements
-        self.sample_time_s = _checks.check_positive_scalar(sample_time_s, "sample_time_s")
+        self.max_offset_deg = float(params.max_offset_deg)
+        if not (self.max_offset_deg >= 0 and math.isfinite(self.max_offset_deg)):
+            raise ValueError(f"max_offset_deg must be finite and >= 0, got {params.max_offset_deg}")
+        self.eye_movements = params.eye_movements
+        self.sample_time_s = _checks.check_positive_scalar(params.sample_time_s, "sample_time_s")
 
-    def generate_parameters(self, batch_size: int, generator=None, frames: int | None = None) -> dict:
+    def generate_parameters(self, batch_size: int, generator: torch.Generator | None = None,
+                            frames: int | None = None) -> dict:
+        """Per-sample offsets (and paths for ``frames`` video frames), drawn on the sampler's device with
+        ``generator`` (which must live there)."""
+        dev = self._generator_device(generator)
+        f64 = dict(dtype=torch.float64, device=dev)
+
         def disk(n):
-            r = self.max_offset_deg * torch.rand(n, generator=generator, dtype=torch.float64).sqrt()
-            a = 2 * math.pi * torch.rand(n, generator=generator, dtype=torch.float64)
+            r = self.max_offset_deg * torch.rand(n, generator=generator, **f64).sqrt()
+            a = 2 * math.pi * torch.rand(n, generator=generator, **f64)
             return torch.stack([r * torch.cos(a), r * torch.sin(a)], 1)
 
-        offset = self._draw(batch_size, generator, disk)
-        keep = self._batch_prob(batch_size, generator)
+        offset = self._draw(batch_size, disk)
+        keep = self._batch_prob(batch_size, generator, dev)
         offset = torch.where(keep[:, None], offset, torch.zeros_like(offset))
         params = {"offset_deg": offset, "batch_prob": keep}
         if frames is not None:
             em = self.eye_movements
             if em is None:
-                path = torch.zeros(batch_size, frames, 2, dtype=torch.float64)
+                path = torch.zeros(batch_size, frames, 2, **f64)
             else:
-                path = self._draw(batch_size, generator, lambda n: em.sample(
-                    n, duration_s=frames * self.sample_time_s, sample_time_s=self.sample_time_s, generator=generator))
+                path = self._draw(batch_size, lambda n: em.sample(
+                    n, duration_s=frames * self.sample_time_s, sample_time_s=self.sample_time_s, generator=generator,
+                    device=dev))
             params["path_deg"] = torch.where(keep[:, None, None], path, torch.zeros_like(path)) + offset[:, None]
         return params
 
-    def forward(self, x, *, generator=None, params=None, return_params=False):
-        _checks.check_tensor(x, "irradiance")
+    def _noise_generator(self, generator):
+        """The generator of the sampler's noise: seeded by one draw from ``generator`` (None stays None)."""
+        if generator is None or self.sampler.noise == "none":
+            return generator
+        seed = int(torch.randint(0, 2 ** 62, (1,), generator=generator, device=generator.device))
+        return torch.Generator(device=generator.device).manual_seed(seed)
+
+    def forward(self, x, *, generator: torch.Generator | None = None, params: dict | None = None,
+                return_params: bool = False):
+        self._check_input(x, "irradiance")
+        self._generator_device(generator)
+        noise_generator = self._noise_generator(generator)
         if params is None:
             params = self.generate_parameters(x.shape[0], generator, frames=x.shape[1] if x.ndim == 5 else None)
-        out = self.apply(x, params)
+        out = self.apply(x, params, generator=noise_generator)
         return (out, params) if return_params else out
 
-    def apply(self, irradiance: torch.Tensor, params: dict) -> torch.Tensor:
-        eye = params["path_deg"] if irradiance.ndim == 5 else params["offset_deg"]
-        return self.sampler(irradiance, eye_positions_deg=eye.to(irradiance.dtype))
+    def apply(self, irradiance: torch.Tensor, params: dict, *,
+              generator: torch.Generator | None = None) -> torch.Tensor:
+        """Excitations at the placements in ``params``; a noisy sampler draws its noise with ``generator``."""
+        self._check_input(irradiance, "irradiance")
+        _check_generator(generator, irradiance.device, type(self).__name__)
+        key = "path_deg" if irradiance.ndim == 5 else "offset_deg"
+        eye = _param(params, key, irradiance.device, irradiance.dtype)
+        return self.sampler(irradiance, eye_positions_deg=eye, generator=generator)

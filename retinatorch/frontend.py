@@ -22,19 +22,33 @@ each.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from . import _checks
-from .mosaic import ConeMosaic, ConeMosaicSampling
-from .optics import WavefrontOptics
-from .optics.wavefront_optics import _padded_size
+from ._cache import DerivedCache
+from .mosaic import ConeMosaic, ConeMosaicDefaults, ConeMosaicSampling
+from .optics import WavefrontOptics, WavefrontOpticsDefaults
 from .photocurrent import PhotocurrentODE
 from .scene import DisplayToSpectral
-from .spectral import luminance_cd_m2, quanta_to_energy, wavelengths_nm as _grid
+from .spectral import wavelengths_nm as _grid
 
-__all__ = ["FrontEnd", "TOLERANCE_TABLE", "LINEAR_PHOTOCURRENT_ERROR_COEFFICIENT"]
+__all__ = ["FrontEnd", "FrontEndDefaults", "TOLERANCE_TABLE", "LINEAR_PHOTOCURRENT_ERROR_COEFFICIENT"]
+
+
+@dataclass(frozen=True)
+class FrontEndDefaults:
+    """The defaults of :meth:`FrontEnd.human` that belong to no single stage (the stages' own defaults live in
+    their dataclasses: :class:`~retinatorch.optics.WavefrontOpticsDefaults`, ...)."""
+
+    display: str = "natural"
+    wavelength_range_nm: tuple = (400.0, 700.0)
+    wavelength_step_nm: float = 10.0
+
+
+DEFAULTS = FrontEndDefaults()
 
 #: Largest error of the linearised photocurrent, in units of the dark current per squared contrast,
 #: measured against the ODE for ±c steps (c <= 0.3) on 1e2-1e5 R*/s backgrounds, foveal and peripheral
@@ -101,81 +115,100 @@ class FrontEnd(nn.Module):
         if abs(optics.pixel_size_deg - sampler.pixel_size_deg) > 1e-12 * optics.pixel_size_deg:
             problems.append(f"pixel sizes differ: optics {optics.pixel_size_deg:.6g} deg, sampler "
                             f"{sampler.pixel_size_deg:.6g} deg")
-        if optics._batched_eye:
+        if optics.batched_eyes:
             problems.append("optics holds a batch of eyes; the front end takes one eye")
-        sizes = {k: v for k, v in (("optics", optics._otf_size), ("sampler", sampler._csr_size)) if v is not None}
+        sizes = {k: v for k, v in (("optics", optics.image_size), ("sampler", sampler.image_size)) if v is not None}
         if len(set(sizes.values())) > 1:
             problems.append(f"image sizes differ: {sizes}")
+        negative = bool((display.spd_quanta < 0).any() or (display.ambient_quanta < 0).any())
+        if negative and not display.clip_negative and not (optics.allow_negative_radiance
+                                                           and sampler.allow_negative_irradiance):
+            problems.append(f"display {display.display.name!r} has negative primary spectra, so its radiance can be "
+                            "negative, which the optics or the sampler rejects: build them with "
+                            "allow_negative_radiance=True / allow_negative_irradiance=True (the exact linear "
+                            "spectra), or the display with clip_negative=True")
         if problems:
             raise ValueError("the stages do not agree: " + "; ".join(problems))
         self.display, self.optics, self.sampler, self.photocurrent = display, optics, sampler, photocurrent
         self.image_size = next(iter(sizes.values()), None)
         self.tolerance = None if tolerance is None else _checks.check_positive_scalar(tolerance, "tolerance")
-        # The effective kernels' OTFs depend only on the stages' buffers: with nothing learnable they are made
-        # once here (as the optics precomputes its OTF) and used while the same stage objects are in place.
-        self.register_buffer("_kernel_otf", None, persistent=False)
-        self.register_buffer("_kernel_sums", None, persistent=False)
-        self._kernel_key = None
+        # the effective kernels' OTFs derive from the stages' state: they live in this cache, keyed on the
+        # stages' derived tensors (rebuilt when a stage's buffer changes or a stage is replaced)
+        self._derived = DerivedCache()
         if self.image_size is not None and not self._has_trainable_parameters():
             with torch.no_grad():
-                otf, sums = self._kernel_spectra(torch.float64, *self.image_size)
-            self._kernel_otf = torch.view_as_real(otf)        # real (..., 2): Module.to(dtype) casts it
-            self._kernel_sums = sums
-            self._kernel_key = self._stage_key()
-
-    def _stage_key(self):
-        return (id(self.display), id(self.optics), id(self.sampler))
+                self._kernel_spectra(torch.float64, self.sampler.wavelengths_nm.device, *self.image_size)
 
     def _has_trainable_parameters(self) -> bool:
         return any(p.requires_grad for p in self.parameters())
 
-    def _kernel_spectra(self, dtype, h: int, w: int):
-        """``rfft2`` of the centred, padded effective kernels ``(3R, P, F1, F2)`` and their sums ``(3R, P)``."""
-        kern = self.effective_kernels(dtype)                                             # (3, R, P, K, K)
-        c, r, p, k, _ = kern.shape
-        half = k // 2
-        hp, wp = _padded_size(h, k), _padded_size(w, k)
-        kp = nn.functional.pad(kern.reshape(c * r, p, k, k), (0, wp - k, 0, hp - k))
-        otf = torch.fft.rfft2(torch.roll(kp, shifts=(-half, -half), dims=(-2, -1)))
-        return otf, kern.reshape(c * r, p, -1).sum(-1)
+    def _kernel_sources(self) -> tuple:
+        d, o, s = self.display, self.optics, self.sampler
+        return (o.psf(torch.float64), o.lens_transmittance(), d.spd_quanta, d.ambient_quanta, s.qe_basis, s.delta_nm)
+
+    def _kernel_spectra(self, dtype, device, h: int, w: int):
+        """``rfft2`` of the centred, padded effective kernels ``(3R, P, F1, F2)`` and their sums ``(3R, P)``
+        (kept until a stage's state changes)."""
+        def build():
+            kern = self.effective_kernels(dtype).to(device)                              # (3, R, P, K, K)
+            c, r, p, k, _ = kern.shape
+            otf = self.optics.kernel_spectrum(kern.reshape(c * r, p, k, k), (h, w))
+            return otf, kern.reshape(c * r, p, -1).sum(-1)
+        return self._derived.get("kernels", self._kernel_sources(), build,
+                                 key=(h, w, dtype, device, self.optics.irradiance_factor()))
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def human(cls, *, image_size, field_of_view_deg: float, display="natural", wavelengths_nm=None,
-              pupil_diameter_mm: float = 3.0, defocus_diopters: float = 0.0, zernike_um=None,
-              mean_luminance_cd_m2: float | None = None, mosaic_center_deg=(0.0, 0.0),
-              integration_time_s: float = 0.005, noise: str = "none", photocurrent=None, seed: int = 0,
-              tolerance: float | None = None, eccentricity_varying: bool = True,
-              qe_rank_tolerance: float = 1e-6) -> "FrontEnd":
+    def human(cls, *, image_size, field_of_view_deg: float, display=None, wavelengths_nm=None,
+              pupil_diameter_mm: float | None = None, defocus_diopters: float | None = None, zernike_um=None,
+              mean_luminance_cd_m2: float | None = None, mosaic_center_deg=None,
+              integration_time_s: float | None = None, noise: str | None = None, photocurrent=None,
+              seed: int | None = None, tolerance: float | None = None, eccentricity_varying: bool | None = None,
+              qe_rank_tolerance: float | None = None, params: FrontEndDefaults | None = None) -> "FrontEnd":
         """A consistent standard human front end in one call.
 
         The pixel size is ``field_of_view_deg / W``; the image is centred on ``mosaic_center_deg`` and the
         mosaic fills it (minus a margin for the apertures). ``zernike_um=None`` uses the Thibos mean for the
         smallest measured pupil >= ``pupil_diameter_mm`` (ISETBio's standard human at 3 mm); given
         coefficients are taken as measured over ``pupil_diameter_mm``. ``tolerance`` picks the wavelength
-        step and PSF support from :data:`TOLERANCE_TABLE` (else 400:10:700 and the optics defaults).
-        ``eccentricity_varying`` and ``qe_rank_tolerance`` go to the sampler: the low-rank path costs one
-        inverse FFT per cone type and rank, so ``eccentricity_varying=False`` (rank 1) is the fastest.
+        step and PSF support from :data:`TOLERANCE_TABLE` (else ``params``' grid, 400:10:700 nm, and the optics
+        defaults). ``eccentricity_varying`` and ``qe_rank_tolerance`` go to the sampler: the low-rank path costs
+        one inverse FFT per cone type and rank, so ``eccentricity_varying=False`` (rank 1) is the fastest.
         With a photocurrent stage, ``tolerance >= 2e-3`` uses one fixed exponential step per input step, and
         low-contrast videos use the linearised model where its measured error is below ``tolerance``
         (:meth:`photocurrent_path`).
+
+        Every argument left None takes its stage's default (:class:`~retinatorch.optics.WavefrontOpticsDefaults`,
+        :class:`~retinatorch.mosaic.ConeMosaicSamplingDefaults`, :class:`~retinatorch.mosaic.ConeMosaicDefaults`)
+        or, for the display and the wavelength grid, ``params`` (:class:`FrontEndDefaults`).
         """
-        h, w = (int(image_size), int(image_size)) if isinstance(image_size, (int, float)) else (int(v) for v in image_size)
+        if params is None:
+            params = DEFAULTS
+        if not isinstance(params, FrontEndDefaults):
+            raise TypeError(f"params must be a FrontEndDefaults or None, got {type(params).__name__}")
+        optics_defaults, mosaic_defaults = WavefrontOpticsDefaults(), ConeMosaicDefaults()
+        display = params.display if display is None else display
+        pupil_diameter_mm = optics_defaults.pupil_diameter_mm if pupil_diameter_mm is None else pupil_diameter_mm
+        mosaic_center_deg = mosaic_defaults.center_deg if mosaic_center_deg is None else mosaic_center_deg
+        seed = mosaic_defaults.seed if seed is None else seed
+        if isinstance(image_size, (int, float)):
+            h, w = int(image_size), int(image_size)
+        else:
+            h, w = (int(v) for v in image_size)
         fov = _checks.check_positive_scalar(field_of_view_deg, "field_of_view_deg")
         pix = fov / w
         radius = None
+        lo, hi = params.wavelength_range_nm
         if tolerance is not None:
             step, radius = _config_for(_checks.check_positive_scalar(tolerance, "tolerance"))
             if wavelengths_nm is None:
-                wavelengths_nm = _grid(400, 700, step)
-        wl = _grid(400, 700, 10) if wavelengths_nm is None else _checks.as_tensor(wavelengths_nm, "wavelengths_nm",
-                                                                                  dtype=torch.float64)
+                wavelengths_nm = _grid(lo, hi, step)
+        wl = _grid(lo, hi, params.wavelength_step_nm) if wavelengths_nm is None else _checks.as_tensor(
+            wavelengths_nm, "wavelengths_nm", dtype=torch.float64)
         is_natural = isinstance(display, str) and display == "natural"
         disp = DisplayToSpectral(display, wavelengths_nm=wl, mean_luminance_cd_m2=mean_luminance_cd_m2)
         optics_kw = dict(wavelengths_nm=wl, pixel_size_deg=pix, defocus_diopters=defocus_diopters,
-                         image_size=(h, w), allow_negative_radiance=is_natural)
-        if radius is not None:
-            optics_kw["psf_radius_factor"] = radius
+                         image_size=(h, w), allow_negative_radiance=is_natural, psf_radius_factor=radius)
         if zernike_um is None:
             optics = WavefrontOptics.from_thibos(pupil_diameter_mm, **optics_kw)
         else:
@@ -199,7 +232,8 @@ class FrontEnd(nn.Module):
         pc = None
         if photocurrent is not None:
             fast = tolerance is not None and tolerance >= PHOTOCURRENT_FIXED_STEP_TOLERANCE
-            pc = PhotocurrentODE(params=photocurrent, max_pde_change=None if fast else 0.1)
+            pc = PhotocurrentODE(params=photocurrent, max_pde_change=None) if fast else PhotocurrentODE(
+                params=photocurrent)
         return cls(disp, optics, sampler, pc, tolerance=tolerance)
 
     # ------------------------------------------------------------------ paths
@@ -222,35 +256,24 @@ class FrontEnd(nn.Module):
         amb = o.irradiance_factor() * o.lens_transmittance() * d.ambient_quanta
         return torch.einsum("crl,l->cr", s.qe_basis * s.delta_nm, amb).to(dtype)
 
-    def _image_scale(self, lin: torch.Tensor):
-        """Per-image factor of the display's mean-luminance scaling (1 without it), from linear intensities."""
-        d = self.display
-        if d.mean_luminance_cd_m2 is None:
-            return None
-        wl = d.wavelengths_nm
-        prim_y = luminance_cd_m2(d.spd_quanta, wl, dim=-1).to(lin.dtype)                 # (P,)
-        amb_y = float(luminance_cd_m2(d.ambient_quanta, wl, dim=0))
-        mean_y = (lin.mean(dim=(-2, -1)) * prim_y).sum(-1) + amb_y                       # (B,)
-        if bool((mean_y <= 0).any()):
-            bad = torch.nonzero(mean_y <= 0).flatten().tolist()
-            raise ValueError(f"rgb images {bad} have zero mean luminance (black, no ambient): they cannot be "
-                             f"scaled to mean_luminance_cd_m2={d.mean_luminance_cd_m2}")
-        return d.mean_luminance_cd_m2 / mean_y
-
     def reduced_images_lowrank(self, rgb: torch.Tensor) -> torch.Tensor:
-        """The exact low-rank path up to the sampler: ``(B, P, H, W)`` -> ``(B, 3, R, H, W)``."""
+        """The exact low-rank path up to the sampler: ``(B, P, H, W)`` -> ``(B, 3, R, H, W)``.
+
+        Raises:
+            ValueError: the display is not linear in its intensities (``clip_negative`` on negative primaries),
+                which the low-rank path cannot represent: use :meth:`forward_spectral`.
+        """
         self._check_rgb(rgb)
+        if not self.display.is_linear:
+            raise ValueError("the low-rank path needs a display linear in its intensities, but this one clips its "
+                             "negative spectra (clip_negative=True): use fe.forward_spectral(rgb), or build the "
+                             "display with clip_negative=False (and the optics/sampler with allow_negative_*=True)")
         lin = self.display.linear_intensities(rgb)                                       # (B, P, H, W)
-        scale = self._image_scale(lin)
+        scale = self.display.luminance_scale(lin)
         b, p, h, w = lin.shape
         c, r = 3, self.sampler.qe_rank
-        if (self._kernel_otf is not None and self._kernel_key == self._stage_key() and (h, w) == self.image_size
-                and not self._has_trainable_parameters()):
-            otf = torch.view_as_complex(self._kernel_otf.to(lin.dtype).contiguous())
-            sums = self._kernel_sums.to(lin.dtype)
-        else:
-            otf, sums = self._kernel_spectra(lin.dtype, h, w)                            # (3R, P, F1, F2)
-        hp, wp = _padded_size(h, self.optics.psf_size_px), _padded_size(w, self.optics.psf_size_px)
+        otf, sums = self._kernel_spectra(lin.dtype, lin.device, h, w)                    # (3R, P, F1, F2)
+        hp, wp = self.optics.fft_shape((h, w))
         if self.optics.padding == "mean":
             mu = lin.mean(dim=(-2, -1), keepdim=True)                                    # (B, P, 1, 1)
             x = lin - mu
@@ -263,7 +286,7 @@ class FrontEnd(nn.Module):
         for kk in range(1, p):                         # (2.8x faster than out-of-place; an einsum was 11x slower)
             spec.addcmul_(xf[:, kk:kk + 1], otf[None, :, kk])
         y = torch.fft.irfft2(spec, s=(hp, wp))[..., :h, :w]                              # (B, 3R, H, W)
-        const = self.ambient_term(lin.dtype).reshape(1, c * r, 1, 1)
+        const = self.ambient_term(lin.dtype).to(lin.device).reshape(1, c * r, 1, 1)
         if mu is not None:
             const = const + torch.einsum("bp,op->bo", mu[..., 0, 0], sums)[..., None, None]
         y = y + const

@@ -1,21 +1,33 @@
-r"""Wavelength grids, resampling of tabulated spectra, energy <-> quanta, luminance and CIE XYZ.
+r"""Wavelength grids, resampling of tabulated spectra, energy <-> quanta, and the sRGB transfer function.
+
+A leaf module: it imports only torch, :mod:`retinatorch._checks` and :mod:`retinatorch.constants`, so
+every other module (the dataset loaders included) may build on it. Colorimetry (luminance, CIE XYZ,
+sRGB rendering), which needs the CIE tables, lives in :mod:`retinatorch.colorimetry`.
 
 Conventions: spectral images are ``(B, L, H, W)`` with ``L`` wavelength samples (the spectral axis
 is ``dim=-3`` by default); radiance is in photons/(s·sr·m²·nm), energy radiance in W/(sr·m²·nm).
 Spectral integrals are Riemann sums :math:`\sum_\lambda f(\lambda)\,\Delta\lambda` with the sample
 widths of :func:`wavelength_weights_nm` (the sampling step on a uniform grid), as ISETBio's
-``ieLuminanceFromPhotons`` does.
+``ieLuminanceFromPhotons`` does. Results follow the dtype and device of the data argument; wavelength
+grids may live on any device (they are small and are moved to the data).
+
+Backward compatibility: ``luminance_cd_m2``, ``radiance_to_xyz``, ``xyz_to_linear_srgb`` and
+``radiance_to_srgb`` used to live here. They are still importable from this module (a module-level
+``__getattr__`` forwards them, on first use, to :mod:`retinatorch.colorimetry`, without a warning);
+new code imports them from :mod:`retinatorch.colorimetry`.
 
 References:
     CIE 15:2018 Colorimetry, 4th ed., doi:10.25039/TR.015.2018.
-    IEC 61966-2-1:1999, sRGB.
+    IEC 61966-2-1:1999, Multimedia systems and equipment – Colour measurement and management – Part 2-1:
+    Default RGB colour space – sRGB.
 """
+
 from __future__ import annotations
 
 import torch
 
 from . import _checks
-from .constants import HC_J_NM, MAX_LUMINOUS_EFFICACY_LM_W
+from .constants import HC_J_NM
 
 __all__ = [
     "wavelengths_nm",
@@ -23,28 +35,49 @@ __all__ = [
     "resample_spectra",
     "energy_to_quanta",
     "quanta_to_energy",
-    "luminance_cd_m2",
-    "radiance_to_xyz",
-    "xyz_to_linear_srgb",
     "srgb_encode",
     "srgb_decode",
-    "radiance_to_srgb",
 ]
 
-#: Relative slack when checking that a requested grid lies inside a table (float round-off only).
+#: Names that moved to :mod:`retinatorch.colorimetry`; still importable from here (see ``__getattr__``).
+_MOVED_TO_COLORIMETRY = ("luminance_cd_m2", "radiance_to_xyz", "xyz_to_linear_srgb", "radiance_to_srgb")
+
+#: Absolute slack (nm) when checking that a requested grid lies inside a table (float round-off only).
 _RANGE_SLACK_NM = 1e-6
+
+
+def __getattr__(name: str):
+    """Forward the colorimetry names that used to live here, importing :mod:`~retinatorch.colorimetry` lazily.
+
+    Lazy so that importing this module never imports the dataset loaders or colour-science.
+    """
+    if name in _MOVED_TO_COLORIMETRY:
+        from . import colorimetry
+
+        return getattr(colorimetry, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_MOVED_TO_COLORIMETRY))
 
 
 def wavelengths_nm(start: float, stop: float, step: float) -> torch.Tensor:
     """A uniform wavelength grid from ``start`` to ``stop`` inclusive.
 
     Args:
-        start: first wavelength in nm.
-        stop: last wavelength in nm; included when ``(stop - start)/step`` is a whole number.
-        step: spacing in nm (> 0).
+        start: first wavelength, nm.
+        stop: last wavelength, nm; included when ``(stop - start)/step`` is a whole number.
+        step: spacing, nm (> 0).
 
     Returns:
-        float64 tensor ``(L,)`` of wavelengths in nm.
+        float64 CPU tensor of wavelengths in nm.
+
+    Shape:
+        ``(L,)`` with ``L = floor((stop - start)/step) + 1``.
+
+    Raises:
+        ValueError: ``step`` not positive and finite, or ``stop < start``.
 
     Example:
         >>> wavelengths_nm(400, 700, 10).shape
@@ -60,8 +93,11 @@ def wavelengths_nm(start: float, stop: float, step: float) -> torch.Tensor:
     return start + step * torch.arange(n, dtype=torch.float64)
 
 
-def _check_grid(wl: torch.Tensor, name: str) -> torch.Tensor:
+def _check_grid(wl, name: str) -> torch.Tensor:
+    """``wl`` as a finite, strictly increasing, real 1-D tensor (its own dtype and device)."""
     wl = _checks.as_tensor(wl, name)
+    if wl.is_complex() or wl.dtype == torch.bool:
+        raise TypeError(f"{name} must hold real wavelengths in nm, got dtype {wl.dtype}")
     _checks.check_ndim(wl, name, 1, "(L,)")
     _checks.check_finite(wl, name)
     if wl.numel() == 0:
@@ -71,17 +107,38 @@ def _check_grid(wl: torch.Tensor, name: str) -> torch.Tensor:
     return wl
 
 
+def _check_dim(x: torch.Tensor, dim: int, name: str) -> int:
+    """``dim`` as a non-negative axis index of ``x`` (ValueError naming ``dim`` otherwise)."""
+    if isinstance(dim, bool) or not isinstance(dim, int):
+        raise TypeError(f"dim must be an int, got {type(dim).__name__}")
+    if not -x.ndim <= dim < x.ndim:
+        raise ValueError(f"dim must be in [{-x.ndim}, {x.ndim}) for {name} of shape {tuple(x.shape)}, got {dim}")
+    return dim % x.ndim
+
+
 def wavelength_weights_nm(wavelengths_nm: torch.Tensor) -> torch.Tensor:
-    """Sample widths Δλ (nm) for spectral sums.
+    r"""Sample widths Δλ (nm) for spectral sums :math:`\sum_\lambda f(\lambda)\,\Delta\lambda`.
 
     On a uniform grid every width is the step (ISETBio's ``binwidth``); on a non-uniform grid the
     width of a sample is half the distance between its neighbours (the ends take the distance to
     their one neighbour). A single wavelength gets width 1 nm.
 
+    Args:
+        wavelengths_nm: strictly increasing wavelengths, nm.
+
+    Returns:
+        widths in nm, dtype and device of ``wavelengths_nm``.
+
     Shape:
         ``(L,)`` -> ``(L,)``.
+
+    Example:
+        >>> wavelength_weights_nm(torch.tensor([400.0, 410.0, 430.0])).tolist()
+        [10.0, 15.0, 20.0]
     """
     wl = _check_grid(wavelengths_nm, "wavelengths_nm")
+    if not wl.is_floating_point():
+        wl = wl.to(torch.float64)
     if wl.numel() == 1:
         return torch.ones_like(wl)
     d = wl[1:] - wl[:-1]
@@ -93,160 +150,186 @@ def wavelength_weights_nm(wavelengths_nm: torch.Tensor) -> torch.Tensor:
     return w
 
 
-def resample_spectra(values: torch.Tensor, table_wavelengths_nm: torch.Tensor,
-                     wavelengths_nm: torch.Tensor, *, dim: int = -1) -> torch.Tensor:
-    """Linear interpolation of tabulated spectra onto another wavelength grid.
+def resample_spectra(
+    values: torch.Tensor, table_wavelengths_nm: torch.Tensor, wavelengths_nm: torch.Tensor, *, dim: int = -1
+) -> torch.Tensor:
+    r"""Linear interpolation of tabulated spectra onto another wavelength grid.
+
+    For a requested wavelength :math:`\lambda` between table samples :math:`\lambda_k \le \lambda \le
+    \lambda_{k+1}`:
+
+    .. math:: f(\lambda) = (1 - t)\,f_k + t\,f_{k+1}, \qquad t = \frac{\lambda - \lambda_k}{\lambda_{k+1} - \lambda_k}
 
     Never extrapolates: a requested wavelength outside the table's range raises ``ValueError``.
-    Differentiable with respect to ``values``.
+    Differentiable with respect to ``values``. The result lives on the device of ``values`` and has
+    its dtype; the two grids may be on any device (they are moved to ``values``' device, where the
+    index arithmetic runs in float64), so no tensor of ``values``' size ever changes device.
 
     Args:
-        values: tabulated values, with the wavelength axis at ``dim`` of length ``K``.
-        table_wavelengths_nm: ``(K,)`` increasing wavelengths of the table, nm.
-        wavelengths_nm: ``(L,)`` wavelengths to interpolate at, nm.
+        values: tabulated values (floating point), with the wavelength axis at ``dim`` of length ``K``.
+        table_wavelengths_nm: ``(K,)`` strictly increasing wavelengths of the table, nm.
+        wavelengths_nm: ``(L,)`` strictly increasing wavelengths to interpolate at, nm.
         dim: the wavelength axis of ``values``.
 
     Returns:
-        ``values`` with axis ``dim`` resampled to length ``L`` (dtype of ``values``).
+        ``values`` with axis ``dim`` resampled to length ``L``, on ``values``' device and dtype.
+
+    Shape:
+        ``(..., K, ...)`` -> ``(..., L, ...)`` (axis ``dim``).
+
+    Raises:
+        TypeError: ``values`` is not a floating-point tensor.
+        ValueError: a grid is not 1-D, finite and strictly increasing; ``values.shape[dim] != K``;
+            ``wavelengths_nm`` reaches outside the table's range.
+
+    Example:
+        >>> table = torch.tensor([400.0, 500.0, 600.0], dtype=torch.float64)
+        >>> resample_spectra(torch.tensor([0.0, 1.0, 4.0]), table, torch.tensor([450.0, 550.0])).tolist()
+        [0.5, 2.5]
     """
-    src = _check_grid(table_wavelengths_nm, "table_wavelengths_nm").to(torch.float64)
-    dst = _check_grid(wavelengths_nm, "wavelengths_nm").to(torch.float64)
     values = _checks.check_tensor(_checks.as_tensor(values, "values"), "values")
-    if values.shape[dim] != src.numel():
-        raise ValueError(f"values must have {src.numel()} samples along dim {dim} to match "
-                         f"table_wavelengths_nm, got shape {tuple(values.shape)}")
+    device = values.device
+    src = _check_grid(table_wavelengths_nm, "table_wavelengths_nm").to(device=device, dtype=torch.float64)
+    dst = _check_grid(wavelengths_nm, "wavelengths_nm").to(device=device, dtype=torch.float64)
+    d = _check_dim(values, dim, "values")
+    if values.shape[d] != src.numel():
+        raise ValueError(
+            f"values must have {src.numel()} samples along dim {dim} to match "
+            f"table_wavelengths_nm, got shape {tuple(values.shape)}"
+        )
     lo, hi = float(src[0]), float(src[-1])
-    if float(dst[0]) < lo - _RANGE_SLACK_NM or float(dst[-1]) > hi + _RANGE_SLACK_NM:
-        raise ValueError(f"wavelengths_nm must lie inside the table's range [{lo:g}, {hi:g}] nm, got "
-                         f"[{float(dst[0]):g}, {float(dst[-1]):g}] nm (no extrapolation)")
+    dst_lo, dst_hi = float(dst[0]), float(dst[-1])
+    if dst_lo < lo - _RANGE_SLACK_NM or dst_hi > hi + _RANGE_SLACK_NM:
+        raise ValueError(
+            f"wavelengths_nm must lie inside the table's range [{lo:g}, {hi:g}] nm, got "
+            f"[{dst_lo:g}, {dst_hi:g}] nm (no extrapolation)"
+        )
     if src.numel() == 1:
-        return values.index_select(dim, torch.zeros(dst.numel(), dtype=torch.long, device=values.device))
+        return values.index_select(d, torch.zeros(dst.numel(), dtype=torch.long, device=device))
     x = dst.clamp(lo, hi)
     idx = (torch.searchsorted(src, x, right=True) - 1).clamp(0, src.numel() - 2)
-    t = (x - src[idx]) / (src[idx + 1] - src[idx])
-    v = values.movedim(dim, -1)
-    t = t.to(device=v.device, dtype=v.dtype if v.is_floating_point() else torch.float64)
-    idx = idx.to(v.device)
+    t = ((x - src[idx]) / (src[idx + 1] - src[idx])).to(values.dtype)
+    v = values.movedim(d, -1)
     out = v[..., idx] * (1 - t) + v[..., idx + 1] * t
-    return out.movedim(-1, dim)
+    return out.movedim(-1, d)
 
 
-def _spectral_view(wl: torch.Tensor, x: torch.Tensor, dim: int) -> torch.Tensor:
-    """``wl`` reshaped to broadcast along axis ``dim`` of ``x``, in ``x``'s dtype and device."""
-    d = dim % x.ndim
-    if x.shape[d] != wl.numel():
-        raise ValueError(f"the spectral axis (dim {dim}) must have {wl.numel()} samples to match "
-                         f"wavelengths_nm, got shape {tuple(x.shape)}")
+def _spectral_factor(factor: torch.Tensor, x: torch.Tensor, dim: int) -> torch.Tensor:
+    """``factor`` ``(L,)`` reshaped to broadcast along axis ``dim`` of ``x``, in ``x``'s dtype and device."""
+    d = _check_dim(x, dim, "x")
+    if x.shape[d] != factor.numel():
+        raise ValueError(
+            f"the spectral axis (dim {dim}) must have {factor.numel()} samples to match "
+            f"wavelengths_nm, got shape {tuple(x.shape)}"
+        )
     shape = [1] * x.ndim
-    shape[d] = wl.numel()
-    return wl.to(dtype=x.dtype, device=x.device).reshape(shape)
+    shape[d] = factor.numel()
+    return factor.to(dtype=x.dtype, device=x.device).reshape(shape)
 
 
 def energy_to_quanta(x: torch.Tensor, wavelengths_nm: torch.Tensor, dim: int = -3) -> torch.Tensor:
-    r"""Energy units (W, J) to photon counts per second (or photons): :math:`q = E\,\lambda/(hc)`.
+    r"""Energy units to photon units: :math:`q(\lambda) = E(\lambda)\,\lambda/(hc)`.
+
+    The factor :math:`\lambda/(hc)` is computed in float64 and cast to ``x``'s dtype and device.
 
     Args:
-        x: spectral quantity in energy units, wavelength axis at ``dim``.
-        wavelengths_nm: ``(L,)`` wavelengths, nm.
+        x: spectral quantity in energy units (W/(sr·m²·nm), W/(m²·nm), J, ...), wavelength axis at ``dim``.
+        wavelengths_nm: ``(L,)`` wavelengths, nm (any device).
         dim: spectral axis of ``x``.
+
+    Returns:
+        the same quantity in photons (photons/(s·sr·m²·nm), ...), shape, dtype and device of ``x``.
+
+    Shape:
+        ``x``: any, with ``x.shape[dim] == L``.
 
     Units:
         W/(sr·m²·nm) -> photons/(s·sr·m²·nm); hc = 1.98644586e-16 J·nm.
+
+    Example:
+        >>> q = energy_to_quanta(torch.ones(1, dtype=torch.float64), torch.tensor([555.0]), dim=0)
+        >>> f"{float(q):.4e}"
+        '2.7939e+18'
     """
-    wl = _check_grid(wavelengths_nm, "wavelengths_nm")
-    return x * (_spectral_view(wl, x, dim) / HC_J_NM)
+    x = _checks.check_tensor(x, "x")
+    wl = _check_grid(wavelengths_nm, "wavelengths_nm").to(torch.float64)
+    return x * _spectral_factor(wl / HC_J_NM, x, dim)
 
 
 def quanta_to_energy(x: torch.Tensor, wavelengths_nm: torch.Tensor, dim: int = -3) -> torch.Tensor:
-    r"""Photon units to energy units: :math:`E = q\,hc/\lambda` (inverse of :func:`energy_to_quanta`)."""
-    wl = _check_grid(wavelengths_nm, "wavelengths_nm")
-    return x * (HC_J_NM / _spectral_view(wl, x, dim))
-
-
-def _weights(wl: torch.Tensor, x: torch.Tensor, dim: int) -> torch.Tensor:
-    return _spectral_view(wavelength_weights_nm(wl), x, dim)
-
-
-def luminance_cd_m2(radiance: torch.Tensor, wavelengths_nm: torch.Tensor, dim: int = -3) -> torch.Tensor:
-    r"""Photopic luminance of a spectral radiance image.
-
-    .. math:: Y = 683\,\mathrm{lm/W} \sum_\lambda V(\lambda)\,\frac{hc}{\lambda}\,q(\lambda)\,\Delta\lambda
-
-    with the CIE 1924 photopic :math:`V(\lambda)` from colour-science.
+    r"""Photon units to energy units: :math:`E(\lambda) = q(\lambda)\,hc/\lambda` (inverse of :func:`energy_to_quanta`).
 
     Args:
-        radiance: photons/(s·sr·m²·nm), spectral axis at ``dim`` (``(B, L, H, W)`` by default).
-        wavelengths_nm: ``(L,)`` wavelengths in 360–830 nm.
+        x: spectral quantity in photons (photons/(s·sr·m²·nm), ...), wavelength axis at ``dim``.
+        wavelengths_nm: ``(L,)`` wavelengths, nm (any device).
+        dim: spectral axis of ``x``.
 
     Returns:
-        luminance in cd/m² with the spectral axis removed: ``(B, H, W)``.
+        the same quantity in energy units (W/(sr·m²·nm), ...), shape, dtype and device of ``x``.
+
+    Shape:
+        ``x``: any, with ``x.shape[dim] == L``.
+
+    Units:
+        photons/(s·sr·m²·nm) -> W/(sr·m²·nm); hc = 1.98644586e-16 J·nm.
+
+    Example:
+        >>> wl = torch.tensor([450.0, 555.0])
+        >>> e = torch.tensor([1.0, 2.0], dtype=torch.float64)
+        >>> torch.allclose(quanta_to_energy(energy_to_quanta(e, wl, dim=0), wl, dim=0), e)
+        True
     """
-    from .datasets.cie import photopic_luminosity
-
-    wl = _check_grid(wavelengths_nm, "wavelengths_nm")
-    v = _spectral_view(photopic_luminosity(wl), radiance, dim)
-    e = quanta_to_energy(radiance, wl, dim)
-    return MAX_LUMINOUS_EFFICACY_LM_W * (e * v * _weights(wl, radiance, dim)).sum(dim)
-
-
-def radiance_to_xyz(radiance: torch.Tensor, wavelengths_nm: torch.Tensor, dim: int = -3) -> torch.Tensor:
-    r"""CIE 1931 2° tristimulus values of a spectral radiance image, Y in cd/m².
-
-    .. math:: (X, Y, Z) = 683 \sum_\lambda (\bar x, \bar y, \bar z)(\lambda)\,E(\lambda)\,\Delta\lambda
-
-    Args:
-        radiance: photons/(s·sr·m²·nm), ``(B, L, H, W)`` (spectral axis ``dim``).
-        wavelengths_nm: ``(L,)`` in 360–830 nm.
-
-    Returns:
-        ``(B, 3, H, W)``: the spectral axis replaced by X, Y, Z.
-    """
-    from .datasets.cie import cie1931_cmfs
-
-    wl = _check_grid(wavelengths_nm, "wavelengths_nm")
-    e = quanta_to_energy(radiance, wl, dim) * _weights(wl, radiance, dim)
-    cmf = cie1931_cmfs(wl).to(dtype=radiance.dtype, device=radiance.device)  # (L, 3)
-    xyz = torch.tensordot(e.movedim(dim, -1), cmf, dims=([-1], [0]))
-    return MAX_LUMINOUS_EFFICACY_LM_W * xyz.movedim(-1, dim)
-
-
-def xyz_to_linear_srgb(xyz: torch.Tensor, dim: int = -3) -> torch.Tensor:
-    """CIE XYZ (Y = 1 for the sRGB white) to linear sRGB (IEC 61966-2-1 matrix, from colour-science)."""
-    from .datasets.cie import srgb_rgb_to_xyz_matrix
-
-    m = torch.linalg.inv(srgb_rgb_to_xyz_matrix()).to(dtype=xyz.dtype, device=xyz.device)
-    return torch.tensordot(xyz.movedim(dim, -1), m.T, dims=([-1], [0])).movedim(-1, dim)
+    x = _checks.check_tensor(x, "x")
+    wl = _check_grid(wavelengths_nm, "wavelengths_nm").to(torch.float64)
+    return x * _spectral_factor(HC_J_NM / wl, x, dim)
 
 
 def srgb_decode(v: torch.Tensor) -> torch.Tensor:
-    r"""sRGB transfer function (IEC 61966-2-1): encoded value in [0, 1] -> linear intensity.
+    r"""sRGB transfer function (IEC 61966-2-1): encoded value -> linear intensity.
 
-    .. math:: r = v/12.92 \;(v \le 0.04045), \quad r = ((v + 0.055)/1.055)^{2.4} \;\text{otherwise}
+    .. math:: r = v/12.92 \;(v \le 0.04045), \qquad r = \left(\frac{v + 0.055}{1.055}\right)^{2.4} \;\text{otherwise}
+
+    An elementwise transfer function, not colorimetry: it needs no table, which is why it lives here.
+
+    Args:
+        v: sRGB-encoded values, nominally in [0, 1] (any shape, floating point).
+
+    Returns:
+        linear intensities, shape, dtype and device of ``v``.
+
+    References:
+        IEC 61966-2-1:1999, sRGB.
+
+    Example:
+        >>> round(float(srgb_decode(torch.tensor(0.5, dtype=torch.float64))), 6)
+        0.214041
     """
     lin = v / 12.92
-    power = torch.exp(2.4 * torch.log((v.clamp(min=0.04045) + 0.055) / 1.055))   # 2.7x faster than ** 2.4 on CPU
+    power = torch.exp(2.4 * torch.log((v.clamp(min=0.04045) + 0.055) / 1.055))  # 2.7x faster than ** 2.4 on CPU
     return torch.where(v <= 0.04045, lin, power)
 
 
 def srgb_encode(r: torch.Tensor) -> torch.Tensor:
-    """Inverse of :func:`srgb_decode`: linear intensity -> sRGB-encoded value (input clipped to [0, 1])."""
+    r"""Inverse sRGB transfer function (IEC 61966-2-1): linear intensity -> encoded value.
+
+    .. math:: v = 12.92\,r \;(r \le 0.0031308), \qquad v = 1.055\,r^{1/2.4} - 0.055 \;\text{otherwise}
+
+    The input is clipped to [0, 1] first (out-of-gamut colours are clipped).
+
+    Args:
+        r: linear intensities (any shape, floating point).
+
+    Returns:
+        sRGB-encoded values in [0, 1], shape, dtype and device of ``r``.
+
+    References:
+        IEC 61966-2-1:1999, sRGB.
+
+    Example:
+        >>> round(float(srgb_encode(srgb_decode(torch.tensor(0.5, dtype=torch.float64)))), 12)
+        0.5
+    """
     r = r.clamp(0.0, 1.0)
     lin = r * 12.92
     power = 1.055 * r.clamp(min=0.0031308) ** (1 / 2.4) - 0.055
     return torch.where(r <= 0.0031308, lin, power)
-
-
-def radiance_to_srgb(radiance: torch.Tensor, wavelengths_nm: torch.Tensor, *,
-                     white_luminance_cd_m2: float | None = None) -> torch.Tensor:
-    """Render spectral radiance ``(B, L, H, W)`` to sRGB-encoded ``(B, 3, H, W)`` in [0, 1] for viewing.
-
-    Args:
-        white_luminance_cd_m2: luminance mapped to sRGB white; default the image's maximum
-            luminance, per image. Out-of-gamut colours are clipped.
-    """
-    xyz = radiance_to_xyz(radiance, wavelengths_nm)
-    if white_luminance_cd_m2 is None:
-        scale = xyz[:, 1].flatten(1).amax(1).clamp(min=torch.finfo(xyz.dtype).tiny).reshape(-1, 1, 1, 1)
-    else:
-        scale = _checks.check_positive_scalar(white_luminance_cd_m2, "white_luminance_cd_m2")
-    return srgb_encode(xyz_to_linear_srgb(xyz / scale))

@@ -33,7 +33,7 @@ class TestLowRankPath:
         # with the reference optics) or making a parameter learnable must bypass them: the low-rank path then
         # still equals the spectral path of the new configuration
         fe = rt.FrontEnd.human(image_size=40, field_of_view_deg=0.6)
-        assert fe._kernel_otf is not None
+        assert len(fe._derived) > 0                                     # kernels made at construction
         rgb = torch.rand(2, 3, 40, 40, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
         before = fe(rgb)
         fe.optics = rt.WavefrontOptics(wavelengths_nm=fe.display.wavelengths_nm, pixel_size_deg=0.6 / 40,
@@ -182,3 +182,128 @@ class TestPhotocurrentChoice:
         rate = fe(video.reshape(60, 3, 24, 24)).reshape(1, 60, -1) / fe.sampler.integration_time_s
         assert fe.photocurrent_path(rate) == "ode"
         assert fe.photocurrent.max_pde_change is None       # tolerance >= 2e-3: one fixed step per ms
+
+
+def _rel(a, b):
+    return float(((a - b).abs() / b.abs().clamp(min=1e-300)).max())
+
+
+class TestDerivedState:
+    """The front end's cached kernels follow its stages' state (issue #13)."""
+
+    def test_load_state_dict_from_a_differently_built_twin(self):
+        # before the fix the kernels, keyed on the stages' id(), kept the old optics after a load
+        a = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5)
+        b = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5, defocus_diopters=0.75,
+                              zernike_um=rt.sample_thibos_zernike(1, 3.0, torch.Generator().manual_seed(2))[0])
+        rgb = torch.rand(2, 3, 32, 32, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        before = a(rgb)
+        a.load_state_dict(b.state_dict())
+        assert _rel(a(rgb), b(rgb)) < 1e-12
+        assert _rel(a(rgb), a.forward_spectral(rgb)) < 1e-10
+        assert _rel(a(rgb), before) > 1e-3
+
+    def test_display_twin(self):
+        # two displays with the same table sizes: the loaded primaries and gamma take effect on both paths
+        a = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5, display="LCD-Dell")
+        b = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5, display="CRT-Dell", mean_luminance_cd_m2=40.0)
+        a.display.mean_luminance_cd_m2 = 40.0
+        rgb = torch.rand(2, 3, 32, 32, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+        a(rgb)
+        a.load_state_dict(b.state_dict())
+        assert _rel(a(rgb), b(rgb)) < 1e-12 and _rel(a.forward_spectral(rgb), b(rgb)) < 1e-10
+
+    def test_in_place_edits_take_effect(self):
+        fe = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5, display="LCD-Apple")
+        rgb = torch.rand(1, 3, 32, 32, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+        before = fe(rgb)
+        for edit in (lambda: fe.optics.defocus_diopters.fill_(0.5), lambda: fe.optics.lens_density.mul_(1.5),
+                     lambda: fe.display.spd_quanta.mul_(2.0), lambda: fe.display.gamma.pow_(1.2)):
+            with torch.no_grad():
+                edit()
+            assert _rel(fe(rgb), fe.forward_spectral(rgb)) < 1e-10
+        assert _rel(fe(rgb), before) > 1e-2
+
+    def test_deepcopy_and_pickle(self):
+        import copy
+        import pickle
+
+        fe = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5)
+        rgb = torch.rand(1, 3, 32, 32, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+        ref = fe(rgb)
+        for other in (copy.deepcopy(fe), pickle.loads(pickle.dumps(fe))):
+            assert _rel(other(rgb), ref) < 1e-12
+        c = copy.deepcopy(fe)
+        with torch.no_grad():
+            c.optics.defocus_diopters.fill_(1.0)
+        assert _rel(c(rgb), ref) > 1e-3 and _rel(fe(rgb), ref) == 0.0
+
+    def test_device(self, device):
+        fe = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5)
+        rgb = torch.rand(2, 3, 32, 32, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+        ref = fe(rgb)
+        moved = fe.to(device)
+        out = moved(rgb.to(device))
+        assert out.device.type == device.type
+        assert _rel(out.cpu(), ref) < 1e-10
+        assert _rel(moved.forward_spectral(rgb.to(device)).cpu(), ref) < 1e-10
+
+    def test_input_checks_switch(self):
+        fe = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5)
+        bad = torch.full((1, 3, 32, 32), 2.0, dtype=torch.float64)
+        with pytest.raises(ValueError, match="rgb must lie in"):
+            fe(bad)
+        with rt.input_checks(False):
+            assert fe(bad).shape == (1, fe.sampler.n_cones)             # no data-dependent check, no sync
+        with pytest.raises(ValueError, match="rgb must lie in"):
+            fe(bad)
+
+
+class TestExactOrRefused:
+    def test_clip_negative_natural_display_is_refused(self):
+        # the low-rank path assumes a linear display: clipping the natural display's negative spectra made
+        # fe(rgb) differ from forward_spectral by ~14% without a word; now it says why and what to use
+        fe = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5)
+        clipped = rt.DisplayToSpectral("natural", wavelengths_nm=fe.display.wavelengths_nm, clip_negative=True)
+        fe2 = rt.FrontEnd(clipped, fe.optics, fe.sampler)
+        rgb = torch.rand(1, 3, 32, 32, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+        with pytest.raises(ValueError, match="forward_spectral"):
+            fe2(rgb)
+        assert torch.isfinite(fe2.forward_spectral(rgb)).all()
+        # clipping a display whose spectra are non-negative is the identity: the low-rank path stays exact
+        lcd = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5, display="LCD-Apple")
+        lcd_clip = rt.FrontEnd(rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=lcd.display.wavelengths_nm,
+                                                    clip_negative=True), lcd.optics, lcd.sampler)
+        assert _rel(lcd_clip(rgb), lcd_clip.forward_spectral(rgb)) < 1e-10
+
+    def test_negative_display_needs_negative_aware_stages(self):
+        wl = rt.wavelengths_nm(400, 700, 10)
+        m = rt.ConeMosaic.generate(size_deg=0.3)
+        d = rt.DisplayToSpectral("natural", wavelengths_nm=wl)
+        o = rt.WavefrontOptics(wavelengths_nm=wl, pixel_size_deg=1 / 60)
+        s = rt.ConeMosaicSampling(m, wavelengths_nm=wl, pixel_size_deg=1 / 60)
+        with pytest.raises(ValueError, match="allow_negative_radiance=True"):
+            rt.FrontEnd(d, o, s)
+
+
+class TestPropertyLowRankEqualsSpectral:
+    """Over random valid configurations the exact low-rank path equals the stage-by-stage path (noise off)."""
+
+    from hypothesis import HealthCheck, given, settings, strategies as st
+
+    @settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+    @given(display=st.sampled_from(["natural", "LCD-Apple", "OLED-Sony", "CRT-Dell", "LCD-Samsung-RGBW"]),
+           pupil=st.sampled_from([2.0, 3.0, 4.5]), defocus=st.floats(-1.0, 1.0),
+           dtype=st.sampled_from([torch.float64, torch.float32]),
+           center=st.tuples(st.floats(-8.0, 8.0), st.floats(-8.0, 8.0)),
+           mean_lum=st.one_of(st.none(), st.floats(1.0, 500.0)), varying=st.booleans(), seed=st.integers(0, 99))
+    def test_equal(self, display, pupil, defocus, dtype, center, mean_lum, varying, seed):
+        fe = rt.FrontEnd.human(image_size=24, field_of_view_deg=0.4, display=display, pupil_diameter_mm=pupil,
+                               defocus_diopters=defocus, mosaic_center_deg=center, mean_luminance_cd_m2=mean_lum,
+                               eccentricity_varying=varying, seed=seed).to(dtype)
+        rgb = torch.rand(2, fe.display.n_primaries, 24, 24, dtype=dtype, generator=torch.Generator().manual_seed(seed))
+        a, b = fe(rgb), fe.forward_spectral(rgb)
+        # the two paths sum the same terms in another order: float64 round-off, or float32 round-off
+        # amplified by the mean-subtracted convolution (relative to each excitation's size)
+        tol = 1e-10 if dtype == torch.float64 else 2e-4
+        assert _rel(a.double(), b.double()) < tol

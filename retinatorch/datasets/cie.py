@@ -1,7 +1,11 @@
 """CIE and Stockman–Sharpe tables, read from colour-science (not copied into data/).
 
-Every function returns float64 tensors resampled linearly onto ``wavelengths_nm`` and raises
-``ValueError`` for wavelengths outside the table.
+Every spectral function returns a float64 CPU tensor resampled linearly
+(:func:`retinatorch.spectral.resample_spectra`) onto ``wavelengths_nm``, which may live on any device
+(it is small and is moved to the table), and raises ``ValueError`` for wavelengths outside the table.
+colour-science is imported on first use, not when this module is imported. Callers that compute with
+these tables (:mod:`retinatorch.colorimetry`, the scene and display layers) cast them to their input's
+dtype and device.
 
 References:
     CIE 15:2018 Colorimetry, 4th ed., doi:10.25039/TR.015.2018 (1931 2° CMFs, 1924 V(λ), D65;
@@ -10,6 +14,7 @@ References:
     fundamentals, energy units, 390–830 nm).
     IEC 61966-2-1:1999 (sRGB primaries and white).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -17,43 +22,109 @@ import torch
 
 from ..spectral import resample_spectra
 
+__all__ = ["cie1931_cmfs", "photopic_luminosity", "d65", "stockman_sharpe_2deg_fundamentals", "srgb_rgb_to_xyz_matrix"]
+
 
 def _from_colour(signal, wavelengths_nm) -> torch.Tensor:
+    """A colour-science (multi-)spectral distribution resampled onto ``wavelengths_nm``: float64, CPU."""
     wl = torch.as_tensor(np.asarray(signal.wavelengths, dtype=np.float64))
     values = torch.as_tensor(np.asarray(signal.values, dtype=np.float64))
     return resample_spectra(values, wl, torch.as_tensor(wavelengths_nm, dtype=torch.float64), dim=0)
 
 
 def cie1931_cmfs(wavelengths_nm) -> torch.Tensor:
-    """CIE 1931 2° colour-matching functions x̄, ȳ, z̄: ``(L, 3)`` float64 (360–830 nm)."""
+    """CIE 1931 2° colour-matching functions x̄, ȳ, z̄ (dimensionless, ȳ = V(λ)).
+
+    Args:
+        wavelengths_nm: ``(L,)`` strictly increasing wavelengths in 360–830 nm.
+
+    Returns:
+        float64 CPU tensor, columns x̄, ȳ, z̄.
+
+    Shape:
+        ``(L, 3)``.
+
+    Example:
+        >>> cie1931_cmfs([555.0]).tolist()
+        [[0.5120501, 1.0, 0.005749999]]
+    """
     import colour
 
     return _from_colour(colour.MSDS_CMFS["CIE 1931 2 Degree Standard Observer"], wavelengths_nm)
 
 
 def photopic_luminosity(wavelengths_nm) -> torch.Tensor:
-    """CIE 1924 photopic luminous efficiency V(λ): ``(L,)`` float64 (360–830 nm)."""
+    """CIE 1924 photopic luminous efficiency V(λ) (dimensionless, 1 at 555 nm).
+
+    Args:
+        wavelengths_nm: ``(L,)`` strictly increasing wavelengths in 360–830 nm.
+
+    Returns:
+        float64 CPU tensor.
+
+    Shape:
+        ``(L,)``.
+
+    Example:
+        >>> photopic_luminosity([555.0]).tolist()
+        [1.0]
+    """
     from colour.colorimetry import SDS_LEFS_PHOTOPIC
 
     return _from_colour(SDS_LEFS_PHOTOPIC["CIE 1924 Photopic Standard Observer"], wavelengths_nm)
 
 
 def d65(wavelengths_nm) -> torch.Tensor:
-    """CIE D65 relative spectral power (energy), ``(L,)`` float64, 100 at 560 nm (300–780 nm)."""
+    """CIE standard illuminant D65, relative spectral power in energy units, 100 at 560 nm.
+
+    Args:
+        wavelengths_nm: ``(L,)`` strictly increasing wavelengths in 300–780 nm.
+
+    Returns:
+        float64 CPU tensor.
+
+    Shape:
+        ``(L,)``.
+
+    Example:
+        >>> d65([560.0]).tolist()
+        [100.0]
+    """
     import colour
 
     return _from_colour(colour.SDS_ILLUMINANTS["D65"], wavelengths_nm)
 
 
 def stockman_sharpe_2deg_fundamentals(wavelengths_nm) -> torch.Tensor:
-    """Stockman & Sharpe (2000) 2° L, M, S cone fundamentals (energy, peak 1): ``(L, 3)`` (390–830 nm)."""
+    """Stockman & Sharpe (2000) 2° L, M, S cone fundamentals (energy units, each peaking at 1).
+
+    Args:
+        wavelengths_nm: ``(L,)`` strictly increasing wavelengths in 390–830 nm.
+
+    Returns:
+        float64 CPU tensor, columns L, M, S.
+
+    Shape:
+        ``(L, 3)``.
+    """
     import colour
 
     return _from_colour(colour.MSDS_CMFS["Stockman & Sharpe 2 Degree Cone Fundamentals"], wavelengths_nm)
 
 
 def srgb_rgb_to_xyz_matrix() -> torch.Tensor:
-    """The sRGB linear-RGB -> XYZ matrix (D65 white, Y_white = 1), ``(3, 3)`` float64."""
+    """The IEC 61966-2-1 linear sRGB -> CIE XYZ matrix (D65 white, Y of the white = 1).
+
+    Returns:
+        float64 CPU tensor, rows X, Y, Z; columns R, G, B.
+
+    Shape:
+        ``(3, 3)``.
+
+    Example:
+        >>> srgb_rgb_to_xyz_matrix().sum(1).tolist()   # the white's XYZ
+        [0.9505, 1.0, 1.089]
+    """
     import colour
 
     return torch.as_tensor(np.asarray(colour.models.RGB_COLOURSPACE_sRGB.matrix_RGB_to_XYZ, dtype=np.float64))

@@ -9,9 +9,9 @@ from .sampling import ConeMosaicSampling, ConeMosaicSamplingDefaults
 
 __all__ += ["ConePigmentDefaults", "macular_density", "outer_segment_length_um", "quantal_efficiency",
             "ConeMosaicSampling", "ConeMosaicSamplingDefaults"]
-from .eye_movements import FixationalEyeMovements
+from .eye_movements import FixationalEyeMovements, FixationalEyeMovementsDefaults
 
-__all__ += ["FixationalEyeMovements"]
-from .to_image import MosaicToImage
+__all__ += ["FixationalEyeMovements", "FixationalEyeMovementsDefaults"]
+from .to_image import MosaicToImage, MosaicToImageDefaults
 
-__all__ += ["MosaicToImage"]
+__all__ += ["MosaicToImage", "MosaicToImageDefaults"]

@@ -26,6 +26,7 @@ References:
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -33,17 +34,33 @@ import torch
 
 from .. import _checks
 
-__all__ = ["FixationalEyeMovements"]
+__all__ = ["FixationalEyeMovements", "FixationalEyeMovementsDefaults"]
 
 
 @dataclass(frozen=True)
-class FixationalEyeMovements:
-    """Generator of batched fixational eye-movement paths (module docstring for the model).
+class FixationalEyeMovementsDefaults:
+    """Every default of :class:`FixationalEyeMovements`, in one place (the model and ISETBio's values are in
+    the module docstring).
 
-    Example:
-        >>> em = FixationalEyeMovements()
-        >>> em.sample(4, duration_s=0.5, sample_time_s=0.005, generator=torch.Generator().manual_seed(0)).shape
-        torch.Size([4, 100, 2])
+    Attributes:
+        control_gamma: drift control gain γ (per 1 ms step).
+        control_noise_sd: control noise ξ s.d., model units.
+        position_noise_sd: position noise η s.d., model units.
+        feedback_gain: delayed-feedback gain λ.
+        feedback_steepness: feedback steepness ε.
+        feedback_delay_s: feedback delays τ ``(horizontal, vertical)``, s.
+        arcmin_per_unit: arcmin per model unit (ISETBio's ``scalarToArcMin``).
+        stabilization_s: settling time discarded before each path, s.
+        microsaccades: whether microsaccades are added to the drift.
+        microsaccade_mean_interval_s: mean inter-saccade interval, s.
+        microsaccade_interval_shape: Gamma shape of the inter-saccade intervals.
+        microsaccade_mean_amplitude_arcmin: mean microsaccade amplitude, arcmin.
+        microsaccade_amplitude_shape: Gamma shape of the amplitudes.
+        microsaccade_speed_deg_s: mean microsaccade speed, deg/s.
+        microsaccade_speed_sd_deg_s: s.d. of the microsaccade speed, deg/s.
+        microsaccade_min_duration_s: shortest microsaccade, s.
+        microsaccade_direction_jitter_deg: s.d. of the return direction's jitter, degrees.
+        step_s: the model's time step, s (also the default ``sample_time_s`` of :meth:`FixationalEyeMovements.sample`).
     """
 
     control_gamma: float = 0.25
@@ -65,37 +82,130 @@ class FixationalEyeMovements:
     microsaccade_direction_jitter_deg: float = 15.0
     step_s: float = 0.001
 
-    def sample(self, batch_size: int, *, duration_s: float, sample_time_s: float = 0.001,
-               generator: torch.Generator | None = None, dtype=torch.float64) -> torch.Tensor:
+
+_FIELDS = tuple(f.name for f in dataclasses.fields(FixationalEyeMovementsDefaults))
+
+
+class FixationalEyeMovements:
+    """Generator of batched fixational eye-movement paths (module docstring for the model).
+
+    Args:
+        params: a :class:`FixationalEyeMovementsDefaults` (None: the defaults) holding every model constant.
+
+    Every other keyword argument (``control_gamma``, ..., ``step_s``) is the field of
+    :class:`FixationalEyeMovementsDefaults` of that name (None: from ``params``); an explicit value overrides
+    ``params``. Each model constant is a read-only attribute of the same name; :attr:`params` holds them all (the
+    keyword overrides applied). Instances compare equal and hash by :attr:`params`.
+
+    Raises:
+        TypeError: ``params`` is not a :class:`FixationalEyeMovementsDefaults`.
+
+    Example:
+        >>> em = FixationalEyeMovements()
+        >>> em.sample(4, duration_s=0.5, sample_time_s=0.005, generator=torch.Generator().manual_seed(0)).shape
+        torch.Size([4, 100, 2])
+        >>> FixationalEyeMovements(FixationalEyeMovementsDefaults(microsaccades=False), step_s=0.002).params.step_s
+        0.002
+    """
+
+    __slots__ = ("params",)
+
+    def __init__(self, params: FixationalEyeMovementsDefaults | None = None, *, control_gamma: float | None = None,
+                 control_noise_sd: float | None = None, position_noise_sd: float | None = None,
+                 feedback_gain: float | None = None, feedback_steepness: float | None = None,
+                 feedback_delay_s: tuple | None = None, arcmin_per_unit: float | None = None,
+                 stabilization_s: float | None = None, microsaccades: bool | None = None,
+                 microsaccade_mean_interval_s: float | None = None, microsaccade_interval_shape: float | None = None,
+                 microsaccade_mean_amplitude_arcmin: float | None = None,
+                 microsaccade_amplitude_shape: float | None = None, microsaccade_speed_deg_s: float | None = None,
+                 microsaccade_speed_sd_deg_s: float | None = None, microsaccade_min_duration_s: float | None = None,
+                 microsaccade_direction_jitter_deg: float | None = None, step_s: float | None = None):
+        if params is None:
+            params = FixationalEyeMovementsDefaults()
+        if not isinstance(params, FixationalEyeMovementsDefaults):
+            raise TypeError(f"params must be a FixationalEyeMovementsDefaults or None, got {type(params).__name__}")
+        given = dict(control_gamma=control_gamma, control_noise_sd=control_noise_sd,
+                     position_noise_sd=position_noise_sd, feedback_gain=feedback_gain,
+                     feedback_steepness=feedback_steepness, feedback_delay_s=feedback_delay_s,
+                     arcmin_per_unit=arcmin_per_unit, stabilization_s=stabilization_s, microsaccades=microsaccades,
+                     microsaccade_mean_interval_s=microsaccade_mean_interval_s,
+                     microsaccade_interval_shape=microsaccade_interval_shape,
+                     microsaccade_mean_amplitude_arcmin=microsaccade_mean_amplitude_arcmin,
+                     microsaccade_amplitude_shape=microsaccade_amplitude_shape,
+                     microsaccade_speed_deg_s=microsaccade_speed_deg_s,
+                     microsaccade_speed_sd_deg_s=microsaccade_speed_sd_deg_s,
+                     microsaccade_min_duration_s=microsaccade_min_duration_s,
+                     microsaccade_direction_jitter_deg=microsaccade_direction_jitter_deg, step_s=step_s)
+        params = dataclasses.replace(params, **{k: v for k, v in given.items() if v is not None})
+        if len(tuple(params.feedback_delay_s)) != 2:
+            raise ValueError(f"feedback_delay_s must be (horizontal, vertical) seconds, got {params.feedback_delay_s}")
+        _checks.check_positive_scalar(params.step_s, "step_s")
+        object.__setattr__(self, "params", params)
+
+    def __setattr__(self, name, value):
+        raise AttributeError(f"FixationalEyeMovements is immutable: build a new one with {name}=... instead")
+
+    def __eq__(self, other):
+        return isinstance(other, FixationalEyeMovements) and self.params == other.params
+
+    def __hash__(self):
+        return hash(self.params)
+
+    def __repr__(self):
+        return f"FixationalEyeMovements({self.params!r})"
+
+    def __reduce__(self):                    # pickling and copying rebuild from params (no attribute setting)
+        return (FixationalEyeMovements, (self.params,))
+
+    def sample(self, batch_size: int, *, duration_s: float, sample_time_s: float | None = None,
+               generator: torch.Generator | None = None, dtype=torch.float64, device=None) -> torch.Tensor:
         """Paths ``(B, T, 2)`` in degrees (x, y), T = round(duration / sample_time), starting at (0, 0).
 
-        The model runs at 1 ms; with ``sample_time_s`` > 1 ms each output sample is the mean position over
-        its interval.
+        The model runs at ``step_s`` (1 ms); with ``sample_time_s`` > ``step_s`` each output sample is the mean
+        position over its interval.
+
+        Args:
+            batch_size: number of paths B.
+            duration_s: length of each path, s.
+            sample_time_s: output sampling interval, s, a whole number of model steps (None: ``step_s``).
+            generator: the random source (on ``device``); None: torch's default generator of ``device``.
+            dtype: dtype of the computation and the result (float64 by default).
+            device: where the paths are drawn and returned (None: the generator's device, else the CPU).
+
+        Returns:
+            ``(B, T, 2)`` degrees, ``dtype``, on ``device``.
+
+        Raises:
+            ValueError: a bad batch size or sampling interval, or a generator on another device than ``device``.
         """
         b = int(batch_size)
         if b < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        device = _resolve_device(generator, device)
         duration_s = _checks.check_positive_scalar(duration_s, "duration_s")
+        sample_time_s = self.step_s if sample_time_s is None else sample_time_s
         sample_time_s = _checks.check_positive_scalar(sample_time_s, "sample_time_s")
         per = sample_time_s / self.step_s
         if abs(per - round(per)) > 1e-6 or round(per) < 1:
-            raise ValueError(f"sample_time_s must be a whole number of {self.step_s * 1e3:g} ms steps, got {sample_time_s}")
+            raise ValueError(f"sample_time_s must be a whole number of {self.step_s * 1e3:g} ms steps, "
+                             f"got {sample_time_s}")
         per = int(round(per))
         t_out = int(round(duration_s / sample_time_s))
         n_keep = t_out * per
         n_stab = int(round(self.stabilization_s / self.step_s))
         n = n_keep + n_stab
         g = generator
+        kw = dict(dtype=dtype, device=device)
         delays = [int(round(d / self.step_s)) for d in self.feedback_delay_s]
-        xi = torch.randn(n, b, 2, generator=g, dtype=dtype) * self.control_noise_sd
-        eta = torch.randn(n, b, 2, generator=g, dtype=dtype) * self.position_noise_sd
-        w = torch.zeros(n + 1, b, 2, dtype=dtype)
-        x = torch.zeros(n + 1, b, 2, dtype=dtype)
-        ms_left = torch.zeros(b, dtype=torch.long)
-        ms_step = torch.zeros(b, 2, dtype=dtype)
-        next_ms = n_stab + self._intervals(b, g, dtype)
+        xi = torch.randn(n, b, 2, generator=g, **kw) * self.control_noise_sd
+        eta = torch.randn(n, b, 2, generator=g, **kw) * self.position_noise_sd
+        w = torch.zeros(n + 1, b, 2, **kw)
+        x = torch.zeros(n + 1, b, 2, **kw)
+        ms_left = torch.zeros(b, dtype=torch.long, device=device)
+        ms_step = torch.zeros(b, 2, **kw)
+        next_ms = n_stab + self._intervals(b, g, dtype, device)
         for t in range(n):
-            fb = torch.zeros(b, 2, dtype=dtype)
+            fb = torch.zeros(b, 2, **kw)
             for axis, d in enumerate(delays):
                 if t > d:
                     fb[:, axis] = self.feedback_gain * torch.tanh(self.feedback_steepness * w[t - d, :, axis])
@@ -105,11 +215,11 @@ class FixationalEyeMovements:
                 start = (next_ms <= t) & (ms_left == 0)
                 if bool(start.any()):
                     idx = torch.nonzero(start).flatten()
-                    amp, dur = self._amplitude_duration(idx.numel(), g, dtype)
-                    direction = self._direction(x[t, idx], amp, g, dtype)
+                    amp, dur = self._amplitude_duration(idx.numel(), g, dtype, device)
+                    direction = self._direction(x[t, idx], amp, g, dtype, device)
                     ms_step[idx] = direction * (amp / dur)[:, None]
                     ms_left[idx] = dur.long()
-                    next_ms[idx] = t + self._intervals(idx.numel(), g, dtype)
+                    next_ms[idx] = t + self._intervals(idx.numel(), g, dtype, device)
                 moving = ms_left > 0
                 step = step + ms_step * moving[:, None]
                 ms_left = (ms_left - 1).clamp(min=0)
@@ -120,42 +230,71 @@ class FixationalEyeMovements:
         return path * (self.arcmin_per_unit / 60.0)
 
     # microsaccade statistics, in model steps and model units
-    def _intervals(self, n, g, dtype):
+    def _intervals(self, n, g, dtype, device):
         shape = self.microsaccade_interval_shape
         scale = self.microsaccade_mean_interval_s / shape / self.step_s
-        return torch.clamp(_gamma(shape, n, g, dtype) * scale, min=1).round().long()
+        return torch.clamp(_gamma(shape, n, g, dtype, device) * scale, min=1).round().long()
 
-    def _amplitude_duration(self, n, g, dtype):
+    def _amplitude_duration(self, n, g, dtype, device):
         shape = self.microsaccade_amplitude_shape
-        amp_arcmin = _gamma(shape, n, g, dtype) * (self.microsaccade_mean_amplitude_arcmin / shape)
-        speed = self.microsaccade_speed_deg_s + self.microsaccade_speed_sd_deg_s * torch.randn(n, generator=g,
-                                                                                               dtype=dtype)
+        amp_arcmin = _gamma(shape, n, g, dtype, device) * (self.microsaccade_mean_amplitude_arcmin / shape)
+        speed = self.microsaccade_speed_deg_s + self.microsaccade_speed_sd_deg_s * torch.randn(
+            n, generator=g, dtype=dtype, device=device)
         dur_s = (amp_arcmin / 60.0) / speed.clamp(min=1.0)
         steps = torch.clamp((dur_s / self.step_s).round(), min=round(self.microsaccade_min_duration_s / self.step_s))
         return amp_arcmin / self.arcmin_per_unit, steps
 
-    def _direction(self, pos, amp, g, dtype):
+    def _direction(self, pos, amp, g, dtype, device):
         n = pos.shape[0]
-        random_angle = torch.rand(n, generator=g, dtype=dtype) * 2 * math.pi
+        random_angle = torch.rand(n, generator=g, dtype=dtype, device=device) * 2 * math.pi
         back = torch.atan2(-pos[:, 1], -pos[:, 0])
-        jitter = torch.randn(n, generator=g, dtype=dtype) * math.radians(self.microsaccade_direction_jitter_deg)
+        jitter_rad = math.radians(self.microsaccade_direction_jitter_deg)
+        jitter = torch.randn(n, generator=g, dtype=dtype, device=device) * jitter_rad
         far = pos.norm(dim=1) > 0.5 * amp
         angle = torch.where(far, back + jitter, random_angle)
         return torch.stack([torch.cos(angle), torch.sin(angle)], 1)
 
 
-def _gamma(shape: float, n: int, g, dtype) -> torch.Tensor:
-    """Gamma(shape, 1) draws with a torch.Generator (Marsaglia–Tsang, shape >= 1)."""
+def _gamma(shape: float, n: int, g, dtype, device) -> torch.Tensor:
+    """Gamma(shape, 1) draws with a torch.Generator on ``device`` (Marsaglia–Tsang, shape >= 1)."""
     d = shape - 1.0 / 3.0
     c = 1.0 / math.sqrt(9 * d)
-    out = torch.empty(n, dtype=dtype)
-    filled = torch.zeros(n, dtype=torch.bool)
+    out = torch.empty(n, dtype=dtype, device=device)
+    filled = torch.zeros(n, dtype=torch.bool, device=device)
     while not bool(filled.all()):
-        z = torch.randn(n, generator=g, dtype=dtype)
-        u = torch.rand(n, generator=g, dtype=dtype)
+        z = torch.randn(n, generator=g, dtype=dtype, device=device)
+        u = torch.rand(n, generator=g, dtype=dtype, device=device)
         v = (1 + c * z) ** 3
         ok = (v > 0) & (torch.log(u.clamp(min=1e-300)) < 0.5 * z ** 2 + d - d * v + d * torch.log(v.clamp(min=1e-300)))
         take = ok & ~filled
         out[take] = (d * v)[take]
         filled |= take
     return out
+
+
+def _field_property(name: str) -> property:
+    return property(lambda self: getattr(self.params, name),
+                    doc=f"``params.{name}`` (:class:`FixationalEyeMovementsDefaults`), read-only.")
+
+
+for _name in _FIELDS:
+    setattr(FixationalEyeMovements, _name, _field_property(_name))
+del _name
+
+
+def _same_device(a: torch.device, b: torch.device) -> bool:
+    """Whether two devices are the same (an unindexed device matches any index of its type)."""
+    return a.type == b.type and (a.index is None or b.index is None or a.index == b.index)
+
+
+def _resolve_device(generator, device) -> torch.device:
+    """The device to draw on: ``device``, else the generator's, else the CPU; a generator elsewhere raises."""
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+    if device is None:
+        return generator.device if generator is not None else torch.device("cpu")
+    device = torch.device(device)
+    if generator is not None and not _same_device(generator.device, device):
+        raise ValueError(f"generator is on {generator.device} but device is {device}: pass "
+                         f"torch.Generator(device={str(device)!r}) or device={str(generator.device)!r}")
+    return device

@@ -44,6 +44,7 @@ import torch
 from torch import nn
 
 from .. import _checks
+from .._cache import DerivedCache
 from ..spectral import wavelength_weights_nm
 from .density import mm_per_deg
 from .lattice import ConeMosaic
@@ -63,6 +64,7 @@ class ConeMosaicSamplingDefaults:
     eccentricity_varying: bool = True
     aperture: str = "pillbox"
     qe_rank_tolerance: float = 1e-6
+    allow_negative_irradiance: bool = False
     samples_per_pixel_area: float = 4.0
     min_aperture_samples: int = 16
     max_aperture_samples: int = 256
@@ -72,10 +74,10 @@ DEFAULTS = ConeMosaicSamplingDefaults()
 NOISE = ("none", "poisson", "gaussian")
 
 
-def _aperture_points(diam_deg: np.ndarray, pixel_deg: float, aperture: str):
+def _aperture_points(diam_deg: np.ndarray, pixel_deg: float, aperture: str, params=DEFAULTS):
     """Sunflower points per cone: offsets (P, 2) deg, owner (P,), weights (P,) summing to 1 per cone."""
-    n_pts = np.clip(np.ceil(DEFAULTS.samples_per_pixel_area * (diam_deg / pixel_deg) ** 2),
-                    DEFAULTS.min_aperture_samples, DEFAULTS.max_aperture_samples).astype(np.int64)
+    n_pts = np.clip(np.ceil(params.samples_per_pixel_area * (diam_deg / pixel_deg) ** 2),
+                    params.min_aperture_samples, params.max_aperture_samples).astype(np.int64)
     owner = np.repeat(np.arange(diam_deg.size), n_pts)
     start = np.concatenate([[0], np.cumsum(n_pts)[:-1]])
     k = np.arange(owner.size) - start[owner]
@@ -102,6 +104,8 @@ class ConeMosaicSampling(nn.Module):
 
     Args:
         mosaic: the cone mosaic.
+        params: a :class:`ConeMosaicSamplingDefaults` holding the defaults of the options below (and the
+            aperture sampling density).
         wavelengths_nm: ``(L,)`` wavelengths of the irradiance (390–830 nm).
         pixel_size_deg: pixel pitch of the irradiance image, degrees.
         integration_time_s: integration time t.
@@ -112,21 +116,39 @@ class ConeMosaicSampling(nn.Module):
         vary_outer_segment: optical density scaled with outer-segment length.
         vary_macular: macular density falls with eccentricity.
         aperture: ``"pillbox"`` or ``"gaussian"``.
-        image_size: ``(H, W)`` to precompute the sparse sampling matrix for.
+        image_size: ``(H, W)`` to precompute the sparse sampling matrix for (:attr:`image_size`; other sizes
+            are built on first use and kept).
         qe_rank_tolerance: relative residual of the per-type low-rank quantal efficiencies.
+        allow_negative_irradiance: accept negative irradiance (the natural display's exact spectra).
+
+    State: the buffers ``wavelengths_nm``, ``positions_deg``, ``cone_types`` and ``aperture_diameter_um``.
+    The quantal efficiencies' low-rank factors, the aperture points and the sampling matrices derive from them
+    and are rebuilt when one changes (``load_state_dict``, an in-place edit, ``.to()``).
 
     Shape:
         ``(B, L, H, W)`` -> ``(B, N)``; ``(B, T, L, H, W)`` -> ``(B, T, N)``; photons/(s·m²·nm) -> R* per
         integration time.
     """
 
-    def __init__(self, mosaic: ConeMosaic, *, wavelengths_nm, pixel_size_deg: float,
-                 integration_time_s: float = DEFAULTS.integration_time_s, noise: str = DEFAULTS.noise,
-                 image_center_deg=None, eccentricity_varying: bool = DEFAULTS.eccentricity_varying,
+    def __init__(self, mosaic: ConeMosaic, params: ConeMosaicSamplingDefaults | None = None, *, wavelengths_nm,
+                 pixel_size_deg: float, integration_time_s: float | None = None, noise: str | None = None,
+                 image_center_deg=None, eccentricity_varying: bool | None = None,
                  vary_aperture: bool | None = None, vary_outer_segment: bool | None = None,
-                 vary_macular: bool | None = None, aperture: str = DEFAULTS.aperture, image_size=None,
-                 qe_rank_tolerance: float = DEFAULTS.qe_rank_tolerance, allow_negative_irradiance: bool = False):
+                 vary_macular: bool | None = None, aperture: str | None = None, image_size=None,
+                 qe_rank_tolerance: float | None = None, allow_negative_irradiance: bool | None = None):
         super().__init__()
+        if params is None:
+            params = DEFAULTS
+        if not isinstance(params, ConeMosaicSamplingDefaults):
+            raise TypeError(f"params must be a ConeMosaicSamplingDefaults or None, got {type(params).__name__}")
+        pick = lambda value, name: getattr(params, name) if value is None else value  # noqa: E731
+        integration_time_s = pick(integration_time_s, "integration_time_s")
+        noise = pick(noise, "noise")
+        eccentricity_varying = pick(eccentricity_varying, "eccentricity_varying")
+        aperture = pick(aperture, "aperture")
+        qe_rank_tolerance = pick(qe_rank_tolerance, "qe_rank_tolerance")
+        allow_negative_irradiance = pick(allow_negative_irradiance, "allow_negative_irradiance")
+        self.params = params
         if not isinstance(mosaic, ConeMosaic):
             raise TypeError(f"mosaic must be a ConeMosaic, got {type(mosaic).__name__}")
         if mosaic.n_cones == 0:
@@ -137,6 +159,7 @@ class ConeMosaicSampling(nn.Module):
         self.integration_time_s = _checks.check_positive_scalar(integration_time_s, "integration_time_s")
         self.noise = _checks.check_choice(noise, "noise", NOISE)
         self.aperture = _checks.check_choice(aperture, "aperture", ("pillbox", "gaussian"))
+        self.qe_rank_tolerance = _checks.check_positive_scalar(qe_rank_tolerance, "qe_rank_tolerance")
         self.allow_negative_irradiance = bool(allow_negative_irradiance)
         center = mosaic.center_deg if image_center_deg is None else image_center_deg
         self.image_center_deg = tuple(float(c) for c in center)
@@ -148,62 +171,129 @@ class ConeMosaicSampling(nn.Module):
         diam_um = mosaic.aperture_diameter_um.clone()
         if not self.vary_aperture:
             diam_um = torch.full_like(diam_um, float(diam_um.median()))
-        self.register_buffer("wavelengths_nm", wl)
-        self.register_buffer("delta_nm", wavelength_weights_nm(wl))
+        # the state: everything else (quantal efficiencies and their low-rank factors, aperture points, sampling
+        # matrices) derives from these buffers and is rebuilt when one is replaced or edited in place
+        self.register_buffer("wavelengths_nm", wl.clone())
         self.register_buffer("positions_deg", mosaic.positions_deg.clone())
         self.register_buffer("cone_types", mosaic.cone_types.clone())
         self.register_buffer("aperture_diameter_um", diam_um)
-        self.register_buffer("aperture_area_m2", math.pi * (diam_um * 1e-6 / 2) ** 2)
+        self._derived = DerivedCache()
+        self.image_size = None if image_size is None else tuple(int(v) for v in image_size)
+        self._qe_factors()                                    # checks the pigment tables cover the wavelengths
+        if self.image_size is not None:
+            self._csr(*self.image_size)
 
-        # ---- per-type low-rank quantal efficiency
-        qe = quantal_efficiency(wl, mosaic.cone_types, mosaic.eccentricity_deg,
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # retinatorch 0.1 stored these; they now derive from the buffers above
+        for name in ("delta_nm", "aperture_area_m2", "qe_coefficients", "qe_basis"):
+            state_dict.pop(prefix + name, None)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    # ------------------------------------------------------------------ derived state
+    @property
+    def eccentricity_deg(self) -> torch.Tensor:
+        """``(N,)`` distance of each cone from the fovea, degrees (from ``positions_deg``)."""
+        return torch.linalg.vector_norm(self.positions_deg, dim=-1)
+
+    @property
+    def delta_nm(self) -> torch.Tensor:
+        """``(L,)`` wavelength sample widths Δλ, nm."""
+        return self._derived.get("delta", (self.wavelengths_nm,), lambda: wavelength_weights_nm(self.wavelengths_nm))
+
+    @property
+    def aperture_area_m2(self) -> torch.Tensor:
+        """``(N,)`` aperture areas π (d/2)², m²."""
+        return math.pi * (self.aperture_diameter_um * 1e-6 / 2) ** 2
+
+    def _qe_factors(self):
+        return self._derived.get("qe", (self.wavelengths_nm, self.cone_types, self.positions_deg), self._make_qe,
+                                 key=(self.vary_outer_segment, self.vary_macular, self.qe_rank_tolerance))
+
+    def _make_qe(self):
+        """Per-type low-rank quantal efficiency: coefficients ``(N, R)``, basis ``(3, R, L)``, rank, residuals."""
+        dev = self.wavelengths_nm.device
+        wl = self.wavelengths_nm.detach().cpu()
+        types = self.cone_types.detach().cpu()
+        qe = quantal_efficiency(wl, types, self.eccentricity_deg.detach().cpu(),
                                 vary_outer_segment=self.vary_outer_segment, vary_macular=self.vary_macular)
+        tol = self.qe_rank_tolerance
         factors, bases, errors = [], [], []
         for c in range(3):
-            rows = qe[mosaic.cone_types == c]
+            rows = qe[types == c]
             if rows.shape[0] == 0:
                 factors.append(torch.zeros(0, 1, dtype=torch.float64))
                 bases.append(torch.zeros(1, wl.numel(), dtype=torch.float64))
                 errors.append(0.0)
                 continue
-            u, s, vh = torch.linalg.svd(rows, full_matrices=False)
-            total = float((s ** 2).sum())
-            resid = torch.sqrt(torch.clamp(total - torch.cumsum(s ** 2, 0), min=0) / max(total, 1e-300))
-            r = int(torch.nonzero(resid <= qe_rank_tolerance)[0]) + 1 if bool((resid <= qe_rank_tolerance).any()) \
-                else s.numel()
-            factors.append(u[:, :r] * s[:r])
+            u, sv, vh = torch.linalg.svd(rows, full_matrices=False)
+            total = float((sv ** 2).sum())
+            resid = torch.sqrt(torch.clamp(total - torch.cumsum(sv ** 2, 0), min=0) / max(total, 1e-300))
+            r = int(torch.nonzero(resid <= tol)[0]) + 1 if bool((resid <= tol).any()) else sv.numel()
+            factors.append(u[:, :r] * sv[:r])
             bases.append(vh[:r])
             errors.append(float(torch.linalg.norm(rows - factors[-1] @ bases[-1]) / torch.linalg.norm(rows)))
         rank = max(b.shape[0] for b in bases)
-        self.qe_rank = rank
-        self.qe_lowrank_relative_error = tuple(errors)
-        coeff = torch.zeros(mosaic.n_cones, rank, dtype=torch.float64)
+        coeff = torch.zeros(types.numel(), rank, dtype=torch.float64)
         basis = torch.zeros(3, rank, wl.numel(), dtype=torch.float64)
         for c in range(3):
-            m = mosaic.cone_types == c
-            coeff[m, : factors[c].shape[1]] = factors[c]
+            coeff[types == c, : factors[c].shape[1]] = factors[c]
             basis[c, : bases[c].shape[0]] = bases[c]
-        self.register_buffer("qe_coefficients", coeff)                       # (N, R)
-        self.register_buffer("qe_basis", basis)                              # (3, R, L)
+        return coeff.to(dev), basis.to(dev), rank, tuple(errors)
 
-        # ---- aperture sample points (degrees)
-        um_per_deg = mm_per_deg(mosaic.eccentricity_deg.numpy()) * 1e3
-        offsets, owner, weights = _aperture_points(diam_um.numpy() / um_per_deg, self.pixel_size_deg, self.aperture)
-        self.register_buffer("point_offsets_deg", torch.as_tensor(offsets), persistent=False)
-        self.register_buffer("point_owner", torch.as_tensor(owner), persistent=False)
-        self.register_buffer("point_weight", torch.as_tensor(weights), persistent=False)
-        self._csr_size = None
-        for c in range(3):
-            self.register_buffer(f"type{c}_index", torch.nonzero(self.cone_types == c).flatten(), persistent=False)
-            for name in ("crow", "col", "val"):
-                self.register_buffer(f"csr{c}_{name}", None, persistent=False)
-        if image_size is not None:
-            h, w = (int(v) for v in image_size)
-            for c, (crow, col, val) in enumerate(self._build_csr(h, w)):
-                setattr(self, f"csr{c}_crow", crow)
-                setattr(self, f"csr{c}_col", col)
-                setattr(self, f"csr{c}_val", val)
-            self._csr_size = (h, w)
+    @property
+    def qe_coefficients(self) -> torch.Tensor:
+        """``(N, R)`` per-cone coefficients of the low-rank quantal efficiency (module docstring)."""
+        return self._qe_factors()[0]
+
+    @property
+    def qe_basis(self) -> torch.Tensor:
+        """``(3, R, L)`` per-type spectral basis v_cr(λ) of the low-rank quantal efficiency."""
+        return self._qe_factors()[1]
+
+    @property
+    def qe_rank(self) -> int:
+        """R, the largest per-type rank (rows beyond a type's own rank are zero)."""
+        return self._qe_factors()[2]
+
+    @property
+    def qe_lowrank_relative_error(self) -> tuple:
+        """Achieved relative Frobenius residual of the low-rank factors, per cone type."""
+        return self._qe_factors()[3]
+
+    def _points(self):
+        """Aperture sample points: offsets ``(P, 2)`` deg, owner ``(P,)``, weights ``(P,)``, on the buffers' device."""
+        def build():
+            ecc = self.eccentricity_deg.detach().cpu().numpy()
+            um_per_deg = mm_per_deg(ecc) * 1e3
+            diam = self.aperture_diameter_um.detach().cpu().numpy()
+            offsets, owner, weights = _aperture_points(diam / um_per_deg, self.pixel_size_deg, self.aperture,
+                                                       self.params)
+            dev = self.positions_deg.device
+            return (torch.as_tensor(offsets, device=dev), torch.as_tensor(owner, device=dev),
+                    torch.as_tensor(weights, device=dev))
+        return self._derived.get("points", (self.positions_deg, self.aperture_diameter_um), build,
+                                 key=(self.pixel_size_deg, self.aperture))
+
+    @property
+    def point_offsets_deg(self) -> torch.Tensor:
+        return self._points()[0]
+
+    @property
+    def point_owner(self) -> torch.Tensor:
+        return self._points()[1]
+
+    @property
+    def point_weight(self) -> torch.Tensor:
+        return self._points()[2]
+
+    def _type_index(self, c: int) -> torch.Tensor:
+        return self._derived.get(f"type{c}", (self.cone_types,), lambda: torch.nonzero(self.cone_types == c).flatten())
+
+    def _csr(self, h: int, w: int):
+        """The CSR sampling matrices for an ``(H, W)`` image (kept until a buffer changes)."""
+        return self._derived.get("csr", (self.positions_deg, self.aperture_diameter_um, self.cone_types),
+                                 lambda: self._build_csr(h, w),
+                                 key=(h, w, self.pixel_size_deg, self.aperture, self.image_center_deg))
 
     # ------------------------------------------------------------------ geometry
     @property
@@ -213,7 +303,7 @@ class ConeMosaicSampling(nn.Module):
     @property
     def quantal_efficiency(self) -> torch.Tensor:
         """Full per-cone quantal efficiency ``(N, L)`` (float64; what the low-rank factors approximate)."""
-        return quantal_efficiency(self.wavelengths_nm, self.cone_types, self.mosaic.eccentricity_deg,
+        return quantal_efficiency(self.wavelengths_nm, self.cone_types, self.eccentricity_deg,
                                   vary_outer_segment=self.vary_outer_segment, vary_macular=self.vary_macular)
 
     def _pixel_coordinates(self, points_deg: torch.Tensor, h: int, w: int):
@@ -224,6 +314,8 @@ class ConeMosaicSampling(nn.Module):
         return row, col
 
     def _check_inside(self, row, col, h, w):
+        if not _checks.input_checks_enabled():     # a data-dependent check (eye positions): reads the device
+            return
         eps = 1e-9
         bad = (row < -eps) | (row > h - 1 + eps) | (col < -eps) | (col > w - 1 + eps)
         if bool(bad.any()):
@@ -249,11 +341,11 @@ class ConeMosaicSampling(nn.Module):
         r0, c0 = r0.long(), c0.long()
         r1 = (r0 + 1).clamp(max=h - 1)
         c1 = (c0 + 1).clamp(max=w - 1)
-        local = torch.empty(self.n_cones, dtype=torch.long)
+        local = torch.empty(self.n_cones, dtype=torch.long, device=self.cone_types.device)
         out = []
         for c in range(3):
             idx = torch.nonzero(self.cone_types == c).flatten()
-            local[idx] = torch.arange(idx.numel())
+            local[idx] = torch.arange(idx.numel(), device=idx.device)
             sel = torch.nonzero(self.cone_types[self.point_owner] == c).flatten()
             owner = local[self.point_owner[sel]].repeat(4)
             pix = torch.cat([r0[sel] * w + c0[sel], r0[sel] * w + c1[sel], r1[sel] * w + c0[sel],
@@ -286,14 +378,10 @@ class ConeMosaicSampling(nn.Module):
 
     def _sample_static(self, reduced: torch.Tensor) -> torch.Tensor:
         b, c, r, h, w = reduced.shape
-        if self._csr_size == (h, w):
-            triplets = [(getattr(self, f"csr{k}_crow"), getattr(self, f"csr{k}_col"), getattr(self, f"csr{k}_val"))
-                        for k in range(3)]
-        else:
-            triplets = self._build_csr(h, w)
+        triplets = self._csr(h, w)
         out = torch.zeros(b, self.n_cones, r, dtype=reduced.dtype, device=reduced.device)
         for k, (crow, col, val) in enumerate(triplets):
-            idx = getattr(self, f"type{k}_index")
+            idx = self._type_index(k)
             if idx.numel() == 0:
                 continue
             with warnings.catch_warnings():

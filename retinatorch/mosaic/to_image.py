@@ -12,6 +12,8 @@ a smooth field to second order in the cone spacing (tested).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 from torch import nn
@@ -19,7 +21,14 @@ from torch import nn
 from .. import _checks
 from .lattice import ConeMosaic
 
-__all__ = ["MosaicToImage"]
+__all__ = ["MosaicToImage", "MosaicToImageDefaults"]
+
+
+@dataclass(frozen=True)
+class MosaicToImageDefaults:
+    """Every default of :class:`MosaicToImage`, in one place."""
+
+    mode: str = "lms"
 
 
 class MosaicToImage(nn.Module):
@@ -28,6 +37,7 @@ class MosaicToImage(nn.Module):
     Args:
         mosaic: the :class:`ConeMosaic` whose values are rendered.
         image_size: ``(H, W)`` or an int.
+        params: a :class:`MosaicToImageDefaults` (the default ``mode``).
         mode: ``"lms"`` (three planes, one per cone type, each interpolated from that type's cones) or
             ``"single"`` (one plane from all cones).
         pixel_size_deg: output pixel pitch (default: the mosaic's extent over the image size).
@@ -37,9 +47,15 @@ class MosaicToImage(nn.Module):
         ``(B, N)`` -> ``(B, 3, H, W)`` (``"lms"``) or ``(B, 1, H, W)`` (``"single"``).
     """
 
-    def __init__(self, mosaic: ConeMosaic, image_size, *, mode: str = "lms", pixel_size_deg: float | None = None,
-                 center_deg=None):
+    def __init__(self, mosaic: ConeMosaic, image_size, params: MosaicToImageDefaults | None = None, *,
+                 mode: str | None = None, pixel_size_deg: float | None = None, center_deg=None):
         super().__init__()
+        if params is None:
+            params = MosaicToImageDefaults()
+        if not isinstance(params, MosaicToImageDefaults):
+            raise TypeError(f"params must be a MosaicToImageDefaults or None, got {type(params).__name__}")
+        self.params = params
+        mode = params.mode if mode is None else mode
         from scipy.spatial import Delaunay, cKDTree
 
         if not isinstance(mosaic, ConeMosaic):

@@ -5,6 +5,7 @@ from .zernike import nm_to_osa, osa_to_nm, zernike_osa
 
 __all__ = ["lens_transmittance", "macular_transmittance", "lca_diopters", "wavefront_psf", "nm_to_osa",
            "osa_to_nm", "zernike_osa"]
-from .wavefront_optics import WavefrontOptics, WavefrontOpticsDefaults, convolve_psf, sample_thibos_zernike
+from .wavefront_optics import (WavefrontOptics, WavefrontOpticsDefaults, convolve_psf, padded_fft_size,
+                               sample_thibos_zernike)
 
-__all__ += ["WavefrontOptics", "WavefrontOpticsDefaults", "convolve_psf", "sample_thibos_zernike"]
+__all__ += ["WavefrontOptics", "WavefrontOpticsDefaults", "convolve_psf", "padded_fft_size", "sample_thibos_zernike"]

@@ -23,7 +23,7 @@ How the PSF is put on the image's pixel grid (pixel pitch ``a``):
   square (display) pixels, non-negative. ``"point"`` keeps the central ``K×K`` frequencies
   (band-limited resampling): the OTF sampled at the image's frequencies, as ISETBio interpolates it.
 * The image is padded (with its per-band mean by default, as ISETBio pads with the mean) to a fast FFT
-  size of at least ``H + K//2``, which is enough for nothing to wrap around (:func:`_padded_size`);
+  size of at least ``H + K//2``, which is enough for nothing to wrap around (:func:`padded_fft_size`);
   the output keeps ``H×W``.
 
 References:
@@ -35,18 +35,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
 
 from .. import _checks
+from .._cache import DerivedCache
 from ..datasets import zernike as zdata
 from ..datasets.pigments import lens_unit_density
-from .wavefront import (ARCMIN_PER_RADIAN, DEFOCUS_J, STILES_CRAWFORD_RHO_PER_MM2, _coefficients_per_wavelength,
-                        psf_from_pupil, pupil_sampling)
+from .wavefront import (ARCMIN_PER_RADIAN, DEFOCUS_J, STILES_CRAWFORD_RHO_PER_MM2, PupilSampling,
+                        _coefficients_per_wavelength, psf_from_pupil, pupil_sampling)
 from .zernike import zernike_osa
 
-__all__ = ["WavefrontOptics", "WavefrontOpticsDefaults", "convolve_psf", "sample_thibos_zernike",
+__all__ = ["WavefrontOptics", "WavefrontOpticsDefaults", "convolve_psf", "padded_fft_size", "sample_thibos_zernike",
            "max_wavefront_slope_mrad"]
 
 
@@ -66,9 +68,17 @@ class WavefrontOpticsDefaults:
     max_fine_samples: int = 2048
     psf_sampling: str = "area"
     padding: str = "mean"
+    allow_negative_radiance: bool = False
 
 
 DEFAULTS = WavefrontOpticsDefaults()
+
+class _Plan(NamedTuple):
+    psf_size_px: int
+    oversampling: int
+    num_fine_samples: int
+    fine_spacing_arcmin: float
+    sampling: PupilSampling
 LEARNABLE = ("zernike_um", "defocus_diopters", "lens_density")
 
 
@@ -80,7 +90,7 @@ def _fast_size(n: int) -> int:
     return m
 
 
-def _padded_size(n: int, k: int) -> int:
+def padded_fft_size(n: int, k: int) -> int:
     """FFT length for an exact linear convolution of ``n`` samples with a centred kernel of odd size ``k``.
 
     The signal sits at ``[0, n)`` with zeros after it and the kernel is rolled so its centre is at 0; the
@@ -89,6 +99,9 @@ def _padded_size(n: int, k: int) -> int:
     padding of a symmetric ``k//2`` on each side.
     """
     return _fast_size(max(n + k // 2, k))
+
+
+_padded_size = padded_fft_size
 
 
 def _is_smooth(n: int, primes=(2, 3, 5, 7)) -> bool:
@@ -155,13 +168,16 @@ def convolve_psf(radiance: torch.Tensor, psf: torch.Tensor, *, padding: str = "m
     return out
 
 
-def sample_thibos_zernike(n: int, pupil_diameter_mm: float, generator: torch.Generator | None = None) -> torch.Tensor:
+def sample_thibos_zernike(n: int, pupil_diameter_mm: float, generator: torch.Generator | None = None, *,
+                          device=None) -> torch.Tensor:
     """Random virtual eyes: ``(n, J)`` OSA coefficients (µm) ~ N(Thibos mean, Thibos covariance).
 
     ``pupil_diameter_mm`` must be one of the measured pupils (3.0, 4.5, 6.0, 7.5 mm); the coefficients
     are defined over that pupil (pass it as ``measured_pupil_diameter_mm``; any calculation pupil up
     to it may be used). The covariance is factorised by its eigen-decomposition (negative round-off
     eigenvalues clipped to 0). Thibos data: research use only.
+
+    ``device`` (default: the generator's, else the CPU) is where the draws are made and returned, float64.
     """
     p = float(pupil_diameter_mm)
     if p not in zdata.THIBOS_PUPILS_MM:
@@ -173,8 +189,10 @@ def sample_thibos_zernike(n: int, pupil_diameter_mm: float, generator: torch.Gen
     cov = zdata.thibos_covariance(p)
     evals, evecs = torch.linalg.eigh(0.5 * (cov + cov.T))
     factor = evecs * evals.clamp(min=0).sqrt()
-    z = torch.randn(n, mean.numel(), generator=generator, dtype=torch.float64)
-    return mean + z @ factor.T
+    if device is None:
+        device = generator.device if generator is not None else torch.device("cpu")
+    z = torch.randn(n, mean.numel(), generator=generator, dtype=torch.float64, device=device)
+    return mean.to(device) + z @ factor.T.to(device)
 
 
 class WavefrontOptics(nn.Module):
@@ -205,23 +223,40 @@ class WavefrontOptics(nn.Module):
         ``(B, L, H, W)`` photons/(s·sr·m²·nm) -> ``(B, L, H, W)`` photons/(s·m²·nm).
 
     Example:
-        >>> optics = WavefrontOptics(wavelengths_nm=wavelengths_nm(400, 700, 10), pixel_size_deg=1 / 60)
+        >>> import torch, retinatorch as rt
+        >>> optics = rt.WavefrontOptics(wavelengths_nm=rt.wavelengths_nm(400, 700, 10), pixel_size_deg=1 / 60)
         >>> optics(torch.ones(1, 31, 32, 32)).shape
         torch.Size([1, 31, 32, 32])
     """
 
-    def __init__(self, *, wavelengths_nm, pixel_size_deg: float, zernike_um=None,
-                 measured_pupil_diameter_mm: float = DEFAULTS.measured_pupil_diameter_mm,
-                 pupil_diameter_mm: float = DEFAULTS.pupil_diameter_mm,
-                 measured_wavelength_nm: float = DEFAULTS.measured_wavelength_nm,
-                 lca: bool = DEFAULTS.lca, defocus_diopters: float = DEFAULTS.defocus_diopters,
-                 lens_density: float = DEFAULTS.lens_density, focal_length_mm: float = DEFAULTS.focal_length_mm,
-                 stiles_crawford=DEFAULTS.stiles_crawford, learnable=(), psf_size_px: int | None = None,
-                 psf_sampling: str = DEFAULTS.psf_sampling, padding: str = DEFAULTS.padding,
-                 psf_radius_factor: float = DEFAULTS.psf_radius_factor,
-                 max_fine_samples: int = DEFAULTS.max_fine_samples, object_distance_m: float | None = None,
-                 image_size=None, allow_negative_radiance: bool = False):
+    def __init__(self, params: WavefrontOpticsDefaults | None = None, *, wavelengths_nm, pixel_size_deg: float,
+                 zernike_um=None, measured_pupil_diameter_mm: float | None = None,
+                 pupil_diameter_mm: float | None = None, measured_wavelength_nm: float | None = None,
+                 lca: bool | None = None, defocus_diopters: float | None = None, lens_density: float | None = None,
+                 focal_length_mm: float | None = None, stiles_crawford=None, learnable=(),
+                 psf_size_px: int | None = None, psf_sampling: str | None = None, padding: str | None = None,
+                 psf_radius_factor: float | None = None, max_fine_samples: int | None = None,
+                 object_distance_m: float | None = None, image_size=None, allow_negative_radiance: bool | None = None):
         super().__init__()
+        if params is None:
+            params = DEFAULTS
+        if not isinstance(params, WavefrontOpticsDefaults):
+            raise TypeError(f"params must be a WavefrontOpticsDefaults or None, got {type(params).__name__}")
+        pick = lambda value, name: getattr(params, name) if value is None else value  # noqa: E731
+        measured_pupil_diameter_mm = pick(measured_pupil_diameter_mm, "measured_pupil_diameter_mm")
+        pupil_diameter_mm = pick(pupil_diameter_mm, "pupil_diameter_mm")
+        measured_wavelength_nm = pick(measured_wavelength_nm, "measured_wavelength_nm")
+        lca = pick(lca, "lca")
+        defocus_diopters = pick(defocus_diopters, "defocus_diopters")
+        lens_density = pick(lens_density, "lens_density")
+        focal_length_mm = pick(focal_length_mm, "focal_length_mm")
+        stiles_crawford = pick(stiles_crawford, "stiles_crawford")
+        psf_sampling = pick(psf_sampling, "psf_sampling")
+        padding = pick(padding, "padding")
+        psf_radius_factor = pick(psf_radius_factor, "psf_radius_factor")
+        max_fine_samples = pick(max_fine_samples, "max_fine_samples")
+        allow_negative_radiance = pick(allow_negative_radiance, "allow_negative_radiance")
+        self.params = params
         wl = _checks.as_tensor(wavelengths_nm, "wavelengths_nm", dtype=torch.float64).flatten()
         _checks.check_finite(wl, "wavelengths_nm")
         self.pixel_size_deg = _checks.check_positive_scalar(pixel_size_deg, "pixel_size_deg")
@@ -239,6 +274,12 @@ class WavefrontOptics(nn.Module):
         self.allow_negative_radiance = bool(allow_negative_radiance)
         self.stiles_crawford_rho = (STILES_CRAWFORD_RHO_PER_MM2 if stiles_crawford is True else
                                     (float(stiles_crawford) if stiles_crawford else None))
+        self.psf_radius_factor = float(psf_radius_factor)
+        self.max_fine_samples = int(max_fine_samples)
+        if psf_size_px is not None and (int(psf_size_px) < 1 or int(psf_size_px) % 2 == 0):
+            raise ValueError(f"psf_size_px must be a positive odd integer, got {psf_size_px}")
+        #: the PSF support K the user fixed (None: planned from the blur, module docstring)
+        self.fixed_psf_size_px = None if psf_size_px is None else int(psf_size_px)
         learnable = tuple(learnable)
         for name in learnable:
             _checks.check_choice(name, "learnable", LEARNABLE)
@@ -260,7 +301,6 @@ class WavefrontOptics(nn.Module):
             z = _checks.as_tensor(zernike_um, "zernike_um", dtype=torch.float64)
         _checks.check_ndim(z, "zernike_um", (1, 2), "(J,) or (B, J)")
         _checks.check_finite(z, "zernike_um")
-        self._batched_eye = z.ndim == 2
         n_coeff = max(z.shape[-1], DEFOCUS_J + 1)
         z = nn.functional.pad(z, (0, n_coeff - z.shape[-1]))
         defocus = torch.as_tensor(float(defocus_diopters), dtype=torch.float64)
@@ -274,14 +314,56 @@ class WavefrontOptics(nn.Module):
                 setattr(self, name, nn.Parameter(t.clone()))
             else:
                 self.register_buffer(name, t.clone())
-        self.register_buffer("wavelengths_nm", wl)
-        if float(lens) > 0 or "lens_density" in learnable:
-            unit = lens_unit_density(wl)
-        else:
-            unit = torch.zeros_like(wl)
-        self.register_buffer("lens_unit_density", unit)
+        self.register_buffer("wavelengths_nm", wl.clone())
+        self.image_size = None if image_size is None else tuple(int(v) for v in image_size)
+        # PSFs, OTFs, the sampling plan and the lens transmittance derive from the buffers above: they live in
+        # this cache and are rebuilt whenever a buffer is replaced or edited in place (load_state_dict too)
+        self._derived = DerivedCache()
+        self._pupil_grid = None                          # (key, PupilSampling on the CPU): see _make_plan
+        self.lens_transmittance()                        # checks the lens table covers the wavelengths
+        self._plan()                                     # raises now for a request that cannot be met
+        if not self._psf_depends_on_parameters():
+            with torch.no_grad():
+                self.psf()
+                if self.image_size is not None:
+                    self.otf(self.image_size)
 
-        # --- sampling plan (module docstring) ---
+    def __getstate__(self):
+        # copies rebuild the pupil grid from the buffers on first use (it can be large)
+        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__.copy()
+        return {**state, "_pupil_grid": None}
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # retinatorch 0.1 stored the lens table, which now derives from wavelengths_nm
+        state_dict.pop(prefix + "lens_unit_density", None)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    # ----- sampling plan (module docstring) -----
+    @property
+    def batched_eyes(self) -> bool:
+        """Whether this layer holds a batch of eyes (``zernike_um`` of shape ``(B, J)``)."""
+        return self.zernike_um.ndim == 2
+
+    def _config_key(self) -> tuple:
+        return (self.pixel_size_deg, self.measured_pupil_diameter_mm, self.pupil_diameter_mm,
+                self.measured_wavelength_nm, self.lca, self.psf_radius_factor, self.max_fine_samples,
+                self.fixed_psf_size_px)
+
+    def _plan_sources(self) -> tuple:
+        # a learnable PSF keeps the plan it was built with (its support must not change while it trains)
+        if self._psf_depends_on_parameters():
+            return (self.wavelengths_nm,)
+        return (self.zernike_um, self.defocus_diopters, self.wavelengths_nm)
+
+    def _plan(self) -> _Plan:
+        """The sampling plan (support K, oversampling s, pupil grid) for the current buffers (cached)."""
+        return self._derived.get("plan", self._plan_sources(), self._make_plan,
+                                 key=(self._config_key(), self.wavelengths_nm.device))
+
+    def _make_plan(self) -> _Plan:
+        wl = self.wavelengths_nm.detach().to(device="cpu", dtype=torch.float64)
+        z = self.zernike_um.detach().to(device="cpu", dtype=torch.float64)
+        n_coeff = z.shape[-1]
         pix_rad = math.radians(self.pixel_size_deg)
         lam_min_mm, lam_max_mm = float(wl.min()) * 1e-6, float(wl.max()) * 1e-6
         p = self.pupil_diameter_mm
@@ -290,11 +372,11 @@ class WavefrontOptics(nn.Module):
         coeffs = _coefficients_per_wavelength(z.reshape(-1, n_coeff), n_coeff, wl,
                                               measured_wavelength_nm=self.measured_wavelength_nm,
                                               measured_pupil_diameter_mm=self.measured_pupil_diameter_mm,
-                                              lca=self.lca, defocus_diopters=defocus)
+                                              lca=self.lca, defocus_diopters=self.defocus_diopters.detach().cpu())
         geom_rad = 1e-3 * max_wavefront_slope_mrad(coeffs, measured_pupil_diameter_mm=self.measured_pupil_diameter_mm,
                                                    pupil_diameter_mm=p)
-        radius_rad = 1.25 * geom_rad + float(psf_radius_factor) * lam_max_mm / p
-        if psf_size_px is None:
+        radius_rad = 1.25 * geom_rad + self.psf_radius_factor * lam_max_mm / p
+        if self.fixed_psf_size_px is None:
             if pix_rad > radius_rad:
                 raise ValueError(
                     f"pixels of {self.pixel_size_deg:g} deg are coarser than the whole PSF support "
@@ -306,49 +388,57 @@ class WavefrontOptics(nn.Module):
             bumped = k
             while not _is_smooth(s * bumped) and bumped < k + 16:
                 bumped += 2
-            if _is_smooth(s * bumped) and s * bumped <= int(max_fine_samples):
+            if _is_smooth(s * bumped) and s * bumped <= self.max_fine_samples:
                 k = bumped
         else:
-            k = int(psf_size_px)
-            if k < 1 or k % 2 == 0:
-                raise ValueError(f"psf_size_px must be a positive odd integer, got {psf_size_px}")
+            k = self.fixed_psf_size_px
         n_fine = s * k
-        if n_fine > int(max_fine_samples):
+        if n_fine > self.max_fine_samples:
             raise ValueError(
                 f"this optics needs {n_fine} PSF samples per side ({k} px x oversampling {s}; geometric blur "
-                f"{math.degrees(geom_rad) * 60:.1f} arcmin) > max_fine_samples={max_fine_samples}: reduce the pupil, "
-                "the defocus or the pixel size, or raise max_fine_samples")
-        self.psf_size_px = k
-        self.oversampling = s
-        self.num_fine_samples = n_fine
-        self.fine_spacing_arcmin = pix_rad / s * ARCMIN_PER_RADIAN
-        sampling = pupil_sampling(n_coeff, wavelengths_nm=wl, num_samples=n_fine,
-                                  sample_spacing_arcmin=self.fine_spacing_arcmin,
-                                  measured_pupil_diameter_mm=self.measured_pupil_diameter_mm,
-                                  pupil_diameter_mm=p)
-        self._num_samples = n_fine
-        for name in ("index", "valid", "basis", "r2_mm2", "dx_mm"):
-            self.register_buffer(f"pupil_{name}", getattr(sampling, name), persistent=False)
-        self.register_buffer("_psf_cache", None, persistent=False)
-        self.register_buffer("_otf_cache", None, persistent=False)
-        self._otf_size = None
-        if not self._psf_depends_on_parameters():
-            with torch.no_grad():
-                self._psf_cache = self._compute_psf(torch.float64)
-            if image_size is not None:
-                h, w = (int(v) for v in image_size)
-                self._otf_size = (h, w)
-                # stored as real (…, 2) so Module.to(float32) casts it instead of dropping the imaginary part
-                self._otf_cache = torch.view_as_real(self._otf_for(self._psf_cache, (h, w)))
+                f"{math.degrees(geom_rad) * 60:.1f} arcmin) > max_fine_samples={self.max_fine_samples}: reduce the "
+                "pupil, the defocus or the pixel size, or raise max_fine_samples")
+        spacing = pix_rad / s * ARCMIN_PER_RADIAN
+        # the pupil grid depends on these numbers alone: kept on the CPU, keyed on their values, so a new plan
+        # with the same grid (after .to(), or an edit that leaves the support unchanged) does not rebuild it
+        key = (n_coeff, n_fine, spacing, p, self.measured_pupil_diameter_mm, tuple(wl.tolist()))
+        entry = self._pupil_grid
+        if entry is None or entry[0] != key:
+            entry = (key, pupil_sampling(n_coeff, wavelengths_nm=wl, num_samples=n_fine, sample_spacing_arcmin=spacing,
+                                         measured_pupil_diameter_mm=self.measured_pupil_diameter_mm,
+                                         pupil_diameter_mm=p))
+            self._pupil_grid = entry
+        ps, dev = entry[1], self.wavelengths_nm.device
+        sampling = PupilSampling(ps.num_samples, ps.index.to(dev), ps.valid.to(dev), ps.basis.to(dev),
+                                 ps.r2_mm2.to(dev), ps.dx_mm.to(dev), ps.wavelengths_nm.to(dev))
+        return _Plan(k, s, n_fine, spacing, sampling)
+
+    @property
+    def psf_size_px(self) -> int:
+        """PSF support K in pixels (odd)."""
+        return self._plan().psf_size_px
+
+    @property
+    def oversampling(self) -> int:
+        """Fine PSF samples per pixel s (odd)."""
+        return self._plan().oversampling
+
+    @property
+    def num_fine_samples(self) -> int:
+        """Fine PSF grid size s·K."""
+        return self._plan().num_fine_samples
+
+    @property
+    def fine_spacing_arcmin(self) -> float:
+        """Spacing of the fine PSF grid, arcmin."""
+        return self._plan().fine_spacing_arcmin
 
     # ----- PSF -----
     def _psf_depends_on_parameters(self) -> bool:
         return "zernike_um" in self.learnable or "defocus_diopters" in self.learnable
 
-    def _sampling(self):
-        from .wavefront import PupilSampling
-        return PupilSampling(self._num_samples, self.pupil_index, self.pupil_valid, self.pupil_basis,
-                             self.pupil_r2_mm2, self.pupil_dx_mm, self.wavelengths_nm)
+    def _sampling(self) -> PupilSampling:
+        return self._plan().sampling
 
     def _fine_psf(self, dtype) -> torch.Tensor:
         """``(B or 1, L, sK, sK)`` PSFs at the fine spacing, from the current parameters."""
@@ -366,9 +456,10 @@ class WavefrontOptics(nn.Module):
     def _blocked_pixel_psf(self, z: torch.Tensor, defocus, aperture=None) -> torch.Tensor:
         """Pixel-grid PSFs ``(B, L, K, K)`` for ``(B, J)`` coefficients, computed a block of wavelengths at a
         time (each block's fine PSFs are integrated to pixels before the next is made)."""
-        full = self._sampling()
+        plan = self._plan()
+        full = plan.sampling
         L = full.wavelengths_nm.numel()
-        step = max(1, self._FINE_BLOCK_ELEMENTS // max(1, z.shape[0] * self._num_samples ** 2))
+        step = max(1, self._FINE_BLOCK_ELEMENTS // max(1, z.shape[0] * plan.num_fine_samples ** 2))
         blocks = []
         for start in range(0, L, step):
             sl = slice(start, min(L, start + step))
@@ -379,7 +470,7 @@ class WavefrontOptics(nn.Module):
                                   measured_pupil_diameter_mm=self.measured_pupil_diameter_mm, lca=self.lca,
                                   defocus_diopters=defocus, stiles_crawford_rho_per_mm2=self.stiles_crawford_rho,
                                   aperture_diameter_mm=aperture, normalize=False)
-            blocks.append(self._pixel_psf(fine))
+            blocks.append(self._pixel_psf(fine, plan))
         return blocks[0] if len(blocks) == 1 else torch.cat(blocks, dim=1)
 
     def psf_for(self, zernike_um: torch.Tensor, *, defocus_diopters=None, pupil_diameter_mm=None,
@@ -392,20 +483,21 @@ class WavefrontOptics(nn.Module):
         down to its own calculation pupil on the same grid (the coefficients stay defined over
         ``measured_pupil_diameter_mm``); the support must then have been sized for the smallest pupil's
         diffraction (``psf_size_px``). Eyes whose blur exceeds the support the layer was built for raise the
-        pupil-sampling error.
+        pupil-sampling error. The PSFs are computed on the device of this layer's buffers.
         """
-        z = _checks.check_finite(_checks.as_tensor(zernike_um, "zernike_um", dtype=dtype), "zernike_um")
+        dev = self.wavelengths_nm.device
+        z = _checks.check_finite(_checks.as_tensor(zernike_um, "zernike_um", dtype=dtype, device=dev), "zernike_um")
         _checks.check_ndim(z, "zernike_um", 2, "(B, J)")
-        n_coeff = self.pupil_basis.shape[1]
+        n_coeff = self._sampling().basis.shape[1]
         if z.shape[1] > n_coeff:
             raise ValueError(f"zernike_um has {z.shape[1]} coefficients; this layer's pupil basis holds {n_coeff}")
         z = nn.functional.pad(z, (0, n_coeff - z.shape[1]))
-        d = self.defocus_diopters.to(dtype) if defocus_diopters is None else torch.as_tensor(defocus_diopters,
-                                                                                             dtype=dtype)
+        d = self.defocus_diopters.to(dtype) if defocus_diopters is None else torch.as_tensor(
+            defocus_diopters, dtype=dtype, device=dev)
         aperture = None
         if pupil_diameter_mm is not None:
-            aperture = torch.as_tensor(pupil_diameter_mm, dtype=torch.float64).reshape(-1)
-            if bool((aperture > self.pupil_diameter_mm * (1 + 1e-12)).any()):
+            aperture = torch.as_tensor(pupil_diameter_mm, dtype=torch.float64, device=dev).reshape(-1)
+            if _checks.input_checks_enabled() and bool((aperture > self.pupil_diameter_mm * (1 + 1e-12)).any()):
                 raise ValueError(f"pupil_diameter_mm must be <= this layer's pupil ({self.pupil_diameter_mm:g} mm), "
                                  f"got max {float(aperture.max()):g}")
         return self._blocked_pixel_psf(z, d, aperture)
@@ -413,50 +505,76 @@ class WavefrontOptics(nn.Module):
     def _compute_psf(self, dtype) -> torch.Tensor:
         z = self.zernike_um.to(dtype)
         psf = self._blocked_pixel_psf(z if z.ndim == 2 else z[None], self.defocus_diopters.to(dtype))
-        return psf if self._batched_eye else psf[0]
+        return psf if self.batched_eyes else psf[0]
 
-    def _pixel_psf(self, fine: torch.Tensor) -> torch.Tensor:
+    def _pixel_psf(self, fine: torch.Tensor, plan: _Plan) -> torch.Tensor:
         """Fine ``(B, L, sK, sK)`` PSFs (any normalisation) -> pixel-grid ``(B, L, K, K)`` summing to 1 (area
         or point sampling)."""
-        k, s = self.psf_size_px, self.oversampling
+        k, s = plan.psf_size_px, plan.oversampling
         if self.psf_sampling == "area":
             psf = fine.reshape(*fine.shape[:-2], k, s, k, s).sum(dim=(-3, -1))
             psf = psf / psf.sum(dim=(-2, -1), keepdim=True)
         else:
             spec = torch.fft.fftshift(torch.fft.fft2(torch.fft.ifftshift(fine, dim=(-2, -1))), dim=(-2, -1))
-            c = self.num_fine_samples // 2
+            c = plan.num_fine_samples // 2
             block = spec[..., c - k // 2:c + k // 2 + 1, c - k // 2:c + k // 2 + 1]
             psf = torch.fft.fftshift(torch.fft.ifft2(torch.fft.ifftshift(block, dim=(-2, -1))), dim=(-2, -1)).real
             psf = psf / psf.sum(dim=(-2, -1), keepdim=True)
         return psf
 
+    def _psf_sources(self) -> tuple:
+        return (self.zernike_um, self.defocus_diopters, self.wavelengths_nm)
+
     def psf(self, dtype=torch.float64) -> torch.Tensor:
-        """The pixel-grid PSFs forward uses: ``(L, K, K)`` (or ``(B, L, K, K)``), each summing to 1."""
-        if self._psf_cache is not None and not self._psf_depends_on_parameters():
-            return self._psf_cache.to(dtype)
-        return self._compute_psf(dtype)
+        """The pixel-grid PSFs forward uses: ``(L, K, K)`` (or ``(B, L, K, K)``), each summing to 1.
+
+        Computed in float64 from the current buffers and kept until one of them changes (or computed in
+        ``dtype`` on every call where a learnable parameter needs its gradient)."""
+        if torch.is_grad_enabled() and self._psf_depends_on_parameters():
+            return self._compute_psf(dtype)
+        psf = self._derived.get("psf", self._psf_sources(), lambda: self._compute_psf(torch.float64),
+                                key=(self._config_key(), self.stiles_crawford_rho, self.psf_sampling))
+        return psf.to(dtype)
 
     def psf_fine(self, dtype=torch.float64) -> torch.Tensor:
         """The PSFs at the fine spacing ``fine_spacing_arcmin`` before pixel integration, ``(L, sK, sK)``."""
         fine = self._fine_psf(dtype)
-        return fine if self._batched_eye else fine[0]
+        return fine if self.batched_eyes else fine[0]
 
-    def _otf_for(self, psf: torch.Tensor, image_size) -> torch.Tensor:
-        h, w = image_size
-        k = psf.shape[-1]
-        half = k // 2
-        hp, wp = _padded_size(h, k), _padded_size(w, k)
-        kern = nn.functional.pad(psf, (0, wp - k, 0, hp - k))
-        return torch.fft.rfft2(torch.roll(kern, shifts=(-half, -half), dims=(-2, -1)))
+    def fft_shape(self, image_size, psf_size_px: int | None = None) -> tuple:
+        """``(Hp, Wp)``: the padded FFT grid an ``(H, W)`` image is convolved on (:func:`padded_fft_size` of each
+        side with the PSF support ``psf_size_px``, default this layer's)."""
+        h, w = (int(v) for v in image_size)
+        k = self.psf_size_px if psf_size_px is None else int(psf_size_px)
+        return padded_fft_size(h, k), padded_fft_size(w, k)
+
+    def kernel_spectrum(self, kernels: torch.Tensor, image_size) -> torch.Tensor:
+        """``rfft2`` of centred kernels ``(..., K, K)`` (K odd) on the padded grid of an ``(H, W)`` image:
+        what :meth:`forward` multiplies an image's spectrum by (for the PSF, :meth:`otf` with ``image_size``).
+
+        Shape:
+            ``(..., K, K)`` -> ``(..., Hp, Wp // 2 + 1)`` complex, ``(Hp, Wp)`` = :meth:`fft_shape`.
+        """
+        k = kernels.shape[-1]
+        if kernels.shape[-2] != k or k % 2 == 0:
+            raise ValueError(f"kernels must be (..., K, K) with K odd, got shape {tuple(kernels.shape)}")
+        hp, wp = self.fft_shape(image_size, k)
+        kern = nn.functional.pad(kernels, (0, wp - k, 0, hp - k))
+        return torch.fft.rfft2(torch.roll(kern, shifts=(-(k // 2), -(k // 2)), dims=(-2, -1)))
 
     def otf(self, image_size=None, dtype=torch.float64) -> torch.Tensor:
         """OTF of :meth:`psf`. Without ``image_size``: ``fft2`` on the K×K grid, DC at the centre (``(L, K, K)``
         complex; frequencies ``(k - K//2) / (K · pixel_size_deg)`` cycles/deg). With ``image_size``: the
-        ``rfft2`` OTF on the padded grid forward multiplies by."""
-        psf = self.psf(dtype)
+        ``rfft2`` OTF on the padded grid forward multiplies by (kept until a buffer changes)."""
         if image_size is None:
+            psf = self.psf(dtype)
             return torch.fft.fftshift(torch.fft.fft2(torch.fft.ifftshift(psf, dim=(-2, -1))), dim=(-2, -1))
-        return self._otf_for(psf, tuple(int(v) for v in image_size))
+        size = tuple(int(v) for v in image_size)
+        if torch.is_grad_enabled() and self._psf_depends_on_parameters():
+            return self.kernel_spectrum(self.psf(dtype), size)
+        psf64 = self.psf(torch.float64)
+        return self._derived.get("otf", (psf64,), lambda: self.kernel_spectrum(psf64, size).to(
+            torch.complex128 if dtype == torch.float64 else torch.complex64), key=(size, dtype))
 
     # ----- forward -----
     def irradiance_factor(self, pupil_diameter_mm=None):
@@ -468,43 +586,90 @@ class WavefrontOptics(nn.Module):
         n = self.focal_length_mm / torch.as_tensor(pupil_diameter_mm, dtype=torch.float64)
         return math.pi / (1 + 4 * n ** 2 * (1 + abs(self.magnification)) ** 2)
 
-    def lens_transmittance(self) -> torch.Tensor:
-        return 10.0 ** (-self.lens_density * self.lens_unit_density)
+    def _lens_unit_density(self) -> torch.Tensor:
+        wl = self.wavelengths_nm
+        try:
+            return lens_unit_density(wl.detach().cpu()).to(wl.device)
+        except ValueError as e:              # outside the table: only a lens of density 0 can go there
+            if "lens_density" in self.learnable or float(self.lens_density) != 0:
+                raise ValueError(f"{e}; set lens_density=0 to use wavelengths outside the lens table") from None
+        return torch.zeros_like(wl)
 
-    def _check_input(self, radiance):
+    def lens_transmittance(self) -> torch.Tensor:
+        """``10^(-lens_density · D(λ))`` ``(L,)`` with D the unit lens density (Stockman & Sharpe table)."""
+        if torch.is_grad_enabled() and self.lens_density.requires_grad:
+            return 10.0 ** (-self.lens_density * self._lens_unit_density())
+        return self._derived.get("lens", (self.lens_density, self.wavelengths_nm),
+                                 lambda: 10.0 ** (-self.lens_density * self._lens_unit_density()))
+
+    def check_input(self, radiance: torch.Tensor) -> torch.Tensor:
+        """Raise a clear error unless ``radiance`` is a ``(B, L, H, W)`` float tensor this layer can take (its
+        wavelength count, finite, non-negative unless ``allow_negative_radiance``; one image per eye for a batch
+        of eyes). The value checks follow :func:`retinatorch.set_input_checks`."""
         _checks.check_tensor(radiance, "radiance")
         _checks.check_ndim(radiance, "radiance", 4, f"(B, {self.wavelengths_nm.numel()}, H, W)")
         if radiance.shape[1] != self.wavelengths_nm.numel():
             raise ValueError(f"radiance must have {self.wavelengths_nm.numel()} wavelength bands, got shape "
                              f"{tuple(radiance.shape)}")
         _checks.check_finite(radiance, "radiance")
-        if not self.allow_negative_radiance:
-            _checks.check_nonnegative(radiance.detach(), "radiance")
-        if self._batched_eye and radiance.shape[0] != self.zernike_um.shape[0]:
+        if not self.allow_negative_radiance and _checks.input_checks_enabled():
+            if radiance.numel() and float(radiance.detach().min()) < 0:
+                raise ValueError(f"radiance must be >= 0, got minimum {float(radiance.detach().min()):.6g} (the "
+                                 "natural display's exact spectra go negative: build the optics with "
+                                 "allow_negative_radiance=True, or the display with clip_negative=True)")
+        if self.batched_eyes and radiance.shape[0] != self.zernike_um.shape[0]:
             raise ValueError(f"radiance batch ({radiance.shape[0]}) must match the {self.zernike_um.shape[0]} "
                              "eyes in zernike_um")
+        return radiance
+
+    def apply_psf(self, radiance: torch.Tensor, psf: torch.Tensor, *, pupil_diameter_mm=None) -> torch.Tensor:
+        r"""Retinal irradiance of ``radiance`` through given PSFs: :meth:`forward` with another eye's PSFs.
+
+        .. math:: E = \frac{\pi}{1 + 4 N_b^2 (1 + |m|)^2}\, T_\text{lens}(\lambda)\,(L \circledast \mathrm{PSF})
+
+        Args:
+            radiance: ``(B, L, H, W)`` photons/(s·sr·m²·nm).
+            psf: ``(L, K, K)`` or ``(B, L, K, K)`` pixel-grid PSFs (e.g. :meth:`psf_for`), each summing to 1.
+            pupil_diameter_mm: None (this layer's pupil) or ``(B,)`` per-image pupils, mm, for the
+                irradiance factor (N_b = focal length / pupil).
+
+        Returns:
+            ``(B, L, H, W)`` photons/(s·m²·nm).
+        """
+        self.check_input(radiance)
+        _checks.check_tensor(psf, "psf")
+        if psf.ndim not in (3, 4) or psf.shape[-3] != radiance.shape[1]:
+            raise ValueError(f"psf must be (L, K, K) or (B, L, K, K) with L = {radiance.shape[1]}, got shape "
+                             f"{tuple(psf.shape)}")
+        out = convolve_psf(radiance, psf.to(radiance.dtype), padding=self.padding)
+        return out * self._irradiance_scale(radiance, pupil_diameter_mm)
+
+    def _irradiance_scale(self, radiance: torch.Tensor, pupil_diameter_mm=None) -> torch.Tensor:
+        """``(1 or B, L, 1, 1)``: the irradiance factor times the lens transmittance, in radiance's dtype."""
+        lens = self.lens_transmittance().to(device=radiance.device, dtype=radiance.dtype)
+        if pupil_diameter_mm is None:
+            return (self.irradiance_factor() * lens).reshape(1, -1, 1, 1)
+        factor = self.irradiance_factor(torch.as_tensor(pupil_diameter_mm, dtype=torch.float64,
+                                                        device=radiance.device).reshape(-1))
+        return factor.to(radiance.dtype).reshape(-1, 1, 1, 1) * lens.reshape(1, -1, 1, 1)
 
     def forward(self, radiance: torch.Tensor) -> torch.Tensor:
-        self._check_input(radiance)
-        dtype = radiance.dtype
-        h, w = radiance.shape[-2:]
-        otf = None
-        if self._otf_cache is not None and self._otf_size == (h, w) and not self._psf_depends_on_parameters():
-            otf = torch.view_as_complex(self._otf_cache.to(dtype).contiguous())
-            psf = self._psf_cache
-        else:
-            psf = self.psf(dtype)
-        blurred = convolve_psf(radiance, psf.to(dtype), padding=self.padding, otf=otf)
-        scale = (self.irradiance_factor() * self.lens_transmittance()).to(dtype)
-        return blurred * scale.reshape(1, -1, 1, 1)
+        self.check_input(radiance)
+        otf = self.otf(radiance.shape[-2:], dtype=radiance.dtype)
+        blurred = convolve_psf(radiance, self.psf(radiance.dtype), padding=self.padding, otf=otf)
+        return blurred * self._irradiance_scale(radiance)
 
     # ----- constructors -----
     @classmethod
-    def diffraction_limited(cls, *, wavelengths_nm, pixel_size_deg: float, pupil_diameter_mm: float = 3.0,
-                            lca: bool = False, **kwargs) -> "WavefrontOptics":
-        """Aberration-free optics (no LCA by default), calculation pupil = measured pupil."""
+    def diffraction_limited(cls, params: WavefrontOpticsDefaults | None = None, *, wavelengths_nm,
+                            pixel_size_deg: float, pupil_diameter_mm: float | None = None, lca: bool = False,
+                            **kwargs) -> "WavefrontOptics":
+        """Aberration-free optics (no LCA unless asked for), calculation pupil = measured pupil (default
+        ``params.pupil_diameter_mm``)."""
+        if pupil_diameter_mm is None:
+            pupil_diameter_mm = (params or DEFAULTS).pupil_diameter_mm
         kwargs.setdefault("measured_pupil_diameter_mm", pupil_diameter_mm)
-        return cls(wavelengths_nm=wavelengths_nm, pixel_size_deg=pixel_size_deg, zernike_um=torch.zeros(15),
+        return cls(params, wavelengths_nm=wavelengths_nm, pixel_size_deg=pixel_size_deg, zernike_um=torch.zeros(15),
                    pupil_diameter_mm=pupil_diameter_mm, lca=lca, **kwargs)
 
     @classmethod
@@ -559,7 +724,7 @@ class WavefrontOptics(nn.Module):
 
     @classmethod
     def from_jaeken_artal(cls, subject: int, eye: str, eccentricity_deg: float, *, wavelengths_nm,
-                          pixel_size_deg: float, pupil_diameter_mm: float = 4.0,
+                          pixel_size_deg: float, pupil_diameter_mm: float = zdata.JAEKEN_ARTAL_PUPIL_MM,
                           subtract_central_refraction: bool = True, **kwargs) -> "WavefrontOptics":
         """Jaeken & Artal (2012) eye at a horizontal eccentricity (4 mm measurement pupil, in focus at 550 nm)."""
         z = cls.jaeken_artal_zernike(subject, eye, eccentricity_deg,
@@ -610,7 +775,7 @@ class WavefrontOptics(nn.Module):
 
     @classmethod
     def from_polans(cls, subject: int, eccentricity_deg, *, wavelengths_nm, pixel_size_deg: float,
-                    pupil_diameter_mm: float = 4.0, subtract_central_refraction: bool = True,
+                    pupil_diameter_mm: float = zdata.POLANS_PUPIL_MM, subtract_central_refraction: bool = True,
                     **kwargs) -> "WavefrontOptics":
         """Polans et al. (2015) right eye at ``(horizontal, vertical)`` eccentricity (4 mm measurement pupil)."""
         z = cls.polans_zernike(subject, eccentricity_deg, subtract_central_refraction=subtract_central_refraction)

@@ -22,8 +22,15 @@
 // cone's result never depends on the other cones (the torch path redoes the step for all cones with the
 // largest m).
 //
-// HILL_H and HILL_N (the integer Hill exponents h and n) are set by -D at build time.
+// HILL_H and HILL_N (the integer Hill exponents h and n) and RETINATORCH_KERNEL_VERSION (native.KERNEL_VERSION,
+// the one place the version lives) are set by -D at build time.
+//
+// The step constants arrive by name: one StepConstants struct of doubles per substep count, its fields the names
+// of solvers._CONSTANTS (RETINATORCH_STEP_CONSTANTS below). native.py fills a ctypes.Structure with the same
+// field names, and checks its size and every field's name and offset against retinatorch_constants_size/_name/
+// _offset before the first call, so a mismatch cannot pass silently.
 #include <cmath>
+#include <cstddef>
 #include <cstdint>
 #include <cstring>
 #include <limits>
@@ -40,12 +47,28 @@
 #ifndef HILL_N
 #error "define HILL_N"
 #endif
+#ifndef RETINATORCH_KERNEL_VERSION
+#error "define RETINATORCH_KERNEL_VERSION (native.KERNEL_VERSION, passed by native.py)"
+#endif
+
+// The step constants of one substep count, by name (the meaning of each: solvers._constants). X-macro: the
+// struct, the names and the offsets below come from this one list.
+#define RETINATORCH_STEP_CONSTANTS(X)                                                                         \
+  X(r_es) X(r_x) X(p_ef) X(p_r) X(p_x) X(p_0) X(i_p) X(i_r) X(i_x) X(i_0) X(s_max_h) X(inv_kgc) X(inv_cd)      \
+  X(ca_e_h) X(ca_u_h) X(ca_e) X(ca_u) X(cs_e) X(cs_1me) X(k)
+
+extern "C" {
+struct StepConstants {
+#define RETINATORCH_FIELD(name) double name;
+  RETINATORCH_STEP_CONSTANTS(RETINATORCH_FIELD)
+#undef RETINATORCH_FIELD
+};
+}  // extern "C"
 
 namespace {
 
 constexpr int64_t BLOCK = 256;  // cones per block: 2 x 6 state arrays of 256 doubles (24 KiB) and two
                                 // temporaries (4 KiB) fit the 32 KiB L1
-constexpr int NCONST = 20;      // the layout of solvers._CONSTANTS
 constexpr int64_t PREFETCH_STEPS = 2;  // the rates of this many steps ahead are prefetched
 
 template <typename T, int E>
@@ -201,7 +224,7 @@ inline void store_row(T* o, const T* w, int64_t n) {
   for (; j < n; ++j) o[j] = w[j];
 }
 
-// The step constants of one substep count (solvers._CONSTANTS), in the kernel's form: the state carries the
+// The step constants of one substep count (a StepConstants), in the kernel's form: the state carries the
 // current w = -k u (pA) instead of u = g^h/(1 + Ca_slow/c_dark), so the output needs no multiplication.
 template <typename T>
 struct Consts {
@@ -212,11 +235,12 @@ struct Consts {
   T w_0, w_cs;      // w = g^h / (w_0 + Ca_slow w_cs): -1/k, -1/(k c_dark)
   T neg_k;
   T p_floor;        // the PDE activity in darkness, eta/phi = p_0 / (1 - p_ef)
-  explicit Consts(const double* c)
-      : r_es(T(c[0])), r_x(T(c[1])), p_ef(T(c[2])), p_r(T(c[3])), p_x(T(c[4])), p_0(T(c[5])), i_p(T(c[6])),
-        i_r(T(c[7])), i_x(T(c[8])), i_0(T(c[9])), s_max_h(T(c[10])), ca_e(T(c[15])), cs_e(T(c[17])),
-        q_e(T(c[13] * c[11])), q_w(T(-c[14] / c[19] * c[11])), cs_q(T(c[18] / c[11])), ca_w(T(-c[16] / c[19])),
-        w_0(T(-1.0 / c[19])), w_cs(T(-c[12] / c[19])), neg_k(T(-c[19])), p_floor(T(c[5] / (1.0 - c[2]))) {}
+  explicit Consts(const StepConstants& c)
+      : r_es(T(c.r_es)), r_x(T(c.r_x)), p_ef(T(c.p_ef)), p_r(T(c.p_r)), p_x(T(c.p_x)), p_0(T(c.p_0)),
+        i_p(T(c.i_p)), i_r(T(c.i_r)), i_x(T(c.i_x)), i_0(T(c.i_0)), s_max_h(T(c.s_max_h)), ca_e(T(c.ca_e)),
+        cs_e(T(c.cs_e)), q_e(T(c.ca_e_h * c.inv_kgc)), q_w(T(-c.ca_u_h / c.k * c.inv_kgc)),
+        cs_q(T(c.cs_1me / c.inv_kgc)), ca_w(T(-c.ca_u / c.k)), w_0(T(-1.0 / c.k)), w_cs(T(-c.inv_cd / c.k)),
+        neg_k(T(-c.k)), p_floor(T(c.p_0 / (1.0 - c.p_ef))) {}
 };
 
 // An integer as wide as T: comparison masks accumulate in it without widening (the loop stays one vector width)
@@ -296,8 +320,8 @@ inline void step_block(const Consts<T>& c, int64_t nb, const T* __restrict__ xs,
 
 // Advances cones [c_begin, c_end) through steps 0 .. n_steps-1 of rate (row stride rate_stride), writing the
 // current after step k to out[(k + 1) * out_stride + cone]. state is (6, state_stride): r, p, ca, cs, g, u,
-// updated in place to the final state. consts holds NCONST values for each substep count m = 1 .. max_m at
-// consts + (m - 1) * NCONST (m = 1: the plain step). max_change <= 0 disables the PDE-change check.
+// updated in place to the final state. consts[m - 1] holds the step constants for m substeps, m = 1 .. max_m
+// (m = 1: the plain step). max_change <= 0 disables the PDE-change check.
 // With next_block (a counter shared by the threads of one call, starting at 0), the blocks of BLOCK cones
 // are taken one at a time from it; without (nullptr), all of them in order.
 // Returns non-zero where a rate read may be negative, NaN or infinite (0: all valid); the caller then checks
@@ -308,14 +332,14 @@ inline void step_block(const Consts<T>& c, int64_t nb, const T* __restrict__ xs,
 template <typename T>
 int64_t integrate(int64_t c_begin, int64_t c_end, int64_t* next_block, int64_t n_steps, const T* rate,
                   int64_t rate_stride, T* out, int64_t out_stride, T* state, int64_t state_stride,
-                  const double* consts, int64_t max_m, double max_change) {
+                  const StepConstants* consts, int64_t max_m, double max_change) {
   alignas(64) T a[6][BLOCK];
   alignas(64) T b[6][BLOCK];
   alignas(64) T w[6][BLOCK];   // the cones redone with one substep count, gathered: start and end of a
   alignas(64) T w2[6][BLOCK];  // substep (swapped), and their rates
   alignas(64) T gx[BLOCK];
   int64_t redo_cone[BLOCK], redo_m[BLOCK], group[BLOCK];
-  const Consts<T> c1(consts);
+  const Consts<T> c1(consts[0]);
   const T mc1 = max_change > 0 ? T(1) + T(max_change) : std::numeric_limits<T>::infinity();  // no check: inf
   const T inf = std::numeric_limits<T>::infinity(), max_state = std::numeric_limits<T>::max();
   Mask<T> invalid = 0;
@@ -380,7 +404,7 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t* next_block, int64_t n
             ++cnt;
           }
           if (cnt == 0) continue;
-          const Consts<T> cm(consts + (m - 1) * NCONST);
+          const Consts<T> cm(consts[m - 1]);
           T (*ws)[BLOCK] = w;
           T (*wn)[BLOCK] = w2;
           Mask<T> ignored = 0;
@@ -407,17 +431,36 @@ int64_t integrate(int64_t c_begin, int64_t c_end, int64_t* next_block, int64_t n
   return invalid ? 1 : 0;
 }
 
+// the names and offsets of StepConstants' fields, in order (retinatorch_constants_name/_offset)
+#define RETINATORCH_NAME(name) #name,
+constexpr const char* kConstantNames[] = {RETINATORCH_STEP_CONSTANTS(RETINATORCH_NAME)};
+#undef RETINATORCH_NAME
+#define RETINATORCH_OFFSET(name) int64_t(offsetof(StepConstants, name)),
+constexpr int64_t kConstantOffsets[] = {RETINATORCH_STEP_CONSTANTS(RETINATORCH_OFFSET)};
+#undef RETINATORCH_OFFSET
+constexpr int64_t kConstantCount = int64_t(sizeof(kConstantOffsets) / sizeof(kConstantOffsets[0]));
+
 }  // namespace
 
 extern "C" {
 
-int retinatorch_kernel_version() { return 4; }
+int retinatorch_kernel_version() { return RETINATORCH_KERNEL_VERSION; }
+
+// The layout of StepConstants, for native.py to check its ctypes.Structure against: the size in bytes, the
+// number of fields, and each field's name and offset (nullptr / -1 past the last field).
+int64_t retinatorch_constants_size() { return int64_t(sizeof(StepConstants)); }
+
+int64_t retinatorch_constants_count() { return kConstantCount; }
+const char* retinatorch_constants_name(int64_t i) {
+  return i >= 0 && i < kConstantCount ? kConstantNames[i] : nullptr;
+}
+int64_t retinatorch_constants_offset(int64_t i) { return i >= 0 && i < kConstantCount ? kConstantOffsets[i] : -1; }
 
 // the entry points, one per floating-point type (integrate's arguments)
 #define RETINATORCH_EXPONENTIAL(name, T)                                                                    \
   int64_t name(int64_t c_begin, int64_t c_end, int64_t* next_block, int64_t n_steps, const T* rate,         \
                int64_t rate_stride, T* out, int64_t out_stride, T* state, int64_t state_stride,             \
-               const double* consts, int64_t max_m, double max_change) {                                    \
+               const StepConstants* consts, int64_t max_m, double max_change) {                             \
     return integrate<T>(c_begin, c_end, next_block, n_steps, rate, rate_stride, out, out_stride, state,     \
                         state_stride, consts, max_m, max_change);                                           \
   }

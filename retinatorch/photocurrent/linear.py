@@ -12,33 +12,69 @@ so a front end can choose it when a scene only needs it.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from .. import _checks
-from .biophys import BiophysicalRHS
+from .biophys import BiophysicalRHS, PhotocurrentParams
 from .ode import check_rate, resolve_params
 from .solvers import exponential_integrate
 
-__all__ = ["PhotocurrentLinear"]
+__all__ = ["PhotocurrentLinear", "PhotocurrentLinearDefaults"]
+
+
+@dataclass(frozen=True)
+class PhotocurrentLinearDefaults:
+    """Every default of :class:`PhotocurrentLinear`, in one place; pass an instance as the layer's ``params``
+    (arguments given to the layer override it).
+
+    Attributes:
+        params: the biophysical parameters: ``"foveal"``, ``"peripheral"`` or a :class:`PhotocurrentParams`.
+        background_rate: X₀ in R*/s (scalar, or a sequence of one per cone).
+        kernel_duration_s: length of the impulse response kept (s).
+
+    Example:
+        >>> PhotocurrentLinearDefaults(background_rate=1e3).kernel_duration_s
+        1.0
+    """
+
+    params: str | PhotocurrentParams = "foveal"
+    background_rate: float | tuple = 0.0
+    kernel_duration_s: float = 1.0
+
+
+DEFAULTS = PhotocurrentLinearDefaults()
 
 
 class PhotocurrentLinear(nn.Module):
     """Linearised photocurrents around ``background_rate`` (module docstring).
 
+    Every argument left at None takes its value from :class:`PhotocurrentLinearDefaults`: the dataclass passed
+    as ``params``, else the module's defaults.
+
     Args:
-        params: ``"foveal"``, ``"peripheral"`` or a :class:`PhotocurrentParams`.
+        params: ``"foveal"``, ``"peripheral"`` or a :class:`PhotocurrentParams`; or a
+            :class:`PhotocurrentLinearDefaults`, whose ``params`` then names the biophysics.
         background_rate: X₀ in R*/s (scalar, or ``(N,)`` one per cone).
         kernel_duration_s: length of the impulse response kept (it decays within ~0.5 s).
 
     Shape:
         ``(B, T, N)`` R*/s -> ``(B, T, N)`` pA (same time grid as :class:`PhotocurrentODE`).
+
+    Example:
+        >>> lin = PhotocurrentLinear("foveal", 1e3)
+        >>> lin(torch.full((1, 50, 2), 1e3, dtype=torch.float64), dt_s=1e-3).shape
+        torch.Size([1, 50, 2])
     """
 
-    def __init__(self, params="foveal", background_rate=0.0, *, kernel_duration_s: float = 1.0):
+    def __init__(self, params=None, background_rate=None, *, kernel_duration_s: float | None = None):
         super().__init__()
-        self.params = resolve_params(params)
+        defaults = params if isinstance(params, PhotocurrentLinearDefaults) else DEFAULTS
+        self.params = resolve_params(defaults.params if params is None or params is defaults else params)
+        background_rate = defaults.background_rate if background_rate is None else background_rate
+        kernel_duration_s = defaults.kernel_duration_s if kernel_duration_s is None else kernel_duration_s
         bg = _checks.as_tensor(background_rate, "background_rate", dtype=torch.float64).flatten()
         _checks.check_nonnegative(_checks.check_finite(bg, "background_rate"), "background_rate")
         self.kernel_duration_s = _checks.check_positive_scalar(kernel_duration_s, "kernel_duration_s")

@@ -1,4 +1,5 @@
-r"""A C++ kernel for the exponential scheme on the CPU, built at first use (``PhotocurrentODE(compile=True)``).
+r"""A C++ kernel for the exponential scheme on the CPU, built at first use (``PhotocurrentODE(backend="native")``,
+and ``backend="auto"`` for CPU inference).
 
 The step is the one of :func:`retinatorch.photocurrent.solvers._advance` (the same equations, constants and
 PDE-change check); what differs is the loop: each call takes a block of 256 cones through every time step
@@ -6,58 +7,179 @@ with the state in L1-sized arrays, so no intermediate goes to memory (the ``torc
 and reloads about fifteen full-length intermediates every 8 steps), and each step of a block runs as four
 short vectorised loops (the source's header says why). On the 2-core CPU this project is measured on, whole
 ``forward`` calls on 50,000 cones × 1 s take 1.6–2.4× less time than with the compiled chunk and 5.5–10×
-less than eager, float32 and float64 (``benchmarks/photocurrent.py --speed-only``).
+less than eager, float32 and float64 (``benchmarks/photocurrent.py --speed-only``; measured with kernel
+version 4. Version 5 changed only how the step constants are passed, once per call; its currents are bitwise
+those of version 4, float32 and float64, checked on 5,000 cones × 300 steps with onsets).
 Differences from the torch path: a cone whose PDE activity changes too fast within a step has that step
 redone with its own substep count (the torch path redoes the step of every cone with the largest count), so
 each cone's result is independent of the others; exp is our own (a table and a polynomial on AVX2, 1.3 ulp;
 a polynomial elsewhere, 2.2 ulp). Results agree with the torch path to within 1e-9 pA in float64 (measured
 4e-13 pA; tested, for the AVX2 and the portable build).
 
-It serves inference only (no autograd: a gradient runs the torch path) on CPU tensors in float32 or float64
-with one substep per input step and integer Hill exponents. The source (``exponential_kernel.cpp``, no
-torch headers) is compiled once per source, flags and exponents with the system C++ compiler (``$CXX``, or
-``c++``/``g++``/``clang++`` on the PATH) into ``$RETINATORCH_CACHE_DIR`` (default
-``~/.cache/retinatorch``; a per-user temporary folder where that is not writable) and loaded with
-:mod:`ctypes`; calls release the GIL, so cones are split over ``torch.get_num_threads()`` Python threads.
-Where no compiler is found or the build fails, :func:`load_exponential_kernel` warns and returns None, and
-the layer runs its torch path.
+It serves inference only (no autograd: a call that needs gradients runs a torch backend, and
+``backend="native"`` refuses it) on CPU tensors in float32 or float64 with one substep per input step and
+integer Hill exponents. The step constants are passed by name: one
+:class:`StepConstants` (a :class:`ctypes.Structure` whose fields are the names of
+:data:`~retinatorch.photocurrent.solvers._CONSTANTS`) per substep count, checked at load against the layout
+the C++ side reports (size, and each field's name and offset).
+
+The cache. The source (``exponential_kernel.cpp``, no torch headers) is compiled once per source, flags
+(the Hill exponents and :data:`KERNEL_VERSION` among them) and compiler with the system C++ compiler
+(``$CXX``, or ``c++``/``g++``/``clang++`` on the PATH) into :func:`kernel_cache_dir`
+(``$RETINATORCH_CACHE_DIR``, else ``$XDG_CACHE_HOME/retinatorch``, else ``~/.cache/retinatorch``), created
+with mode 0700 (its missing parents too). Where that folder cannot be created or written, or there is no
+usable home folder, a fresh private folder from :func:`tempfile.mkdtemp` serves this process (removed at
+exit); never a predictable name in the shared temporary directory. A cache folder or cached file that is a
+symbolic link, is owned by another user, or is group- or world-writable is refused: a warning, and the layer
+runs its torch path. Builds are atomic (a temporary file in the same folder, then :func:`os.replace`), and
+each ``.so`` has a manifest beside it (JSON: ``kernel_version``, the ``sha256`` of the ``.so``, the cache
+``key``), written atomically after the build. Before loading, the manifest's version and key must match and
+the file's sha256 must equal the manifest's; after loading, ``retinatorch_kernel_version()`` and the constants'
+layout must match. A cached kernel failing any of these (truncated, corrupt, stale, missing symbols, bad
+manifest) is rebuilt once; where the rebuild fails too, or no compiler is found, :func:`load_exponential_kernel`
+warns (unless ``warn=False``) and returns None, and the layer runs its torch path. Calls release the GIL, so
+cones are split over ``torch.get_num_threads()`` Python threads.
 """
 from __future__ import annotations
 
+import atexit
 import ctypes
 import hashlib
+import json
 import os
 import platform
 import shutil
+import stat
 import subprocess
 import tempfile
 import threading
 import warnings
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import torch
 
-__all__ = ["ExponentialKernel", "load_exponential_kernel", "kernel_cache_dir"]
+from .solvers import _CONSTANTS
+
+__all__ = ["KERNEL_VERSION", "ExponentialKernel", "StepConstants", "load_exponential_kernel", "kernel_cache_dir"]
+
+#: The kernel's ABI version: the one place it lives. Passed to the compiler as ``-DRETINATORCH_KERNEL_VERSION``
+#: (so it is part of the cache key), written to the manifest, and checked against
+#: ``retinatorch_kernel_version()`` after loading. Bump it whenever the C interface changes.
+#: 5: the step constants as an array of :class:`StepConstants` (by name) instead of an (M, 20) table.
+KERNEL_VERSION = 5
 
 _SOURCE = Path(__file__).with_name("exponential_kernel.cpp")
-_VERSION = 4
-_N_CONSTANTS = 20
 _MIN_CONES_PER_THREAD = 2048   # below this one thread is faster than starting more
+_PRIVATE_MODE = 0o700
+_process_dir: Path | None = None     # the mkdtemp fallback folder of this process, made on first need
+_process_dir_lock = threading.Lock()
 
 
-def kernel_cache_dir() -> Path:
+class StepConstants(ctypes.Structure):
+    """The step constants of one substep count, by name: one ``double`` per name of
+    :data:`~retinatorch.photocurrent.solvers._CONSTANTS` (the C++ ``StepConstants``; its layout is checked
+    against this one when a kernel is loaded)."""
+
+    _fields_ = [(name, ctypes.c_double) for name in _CONSTANTS]
+
+
+def _constants_layout() -> tuple:
+    """``(size, ((name, offset), ...))`` of :class:`StepConstants` as ctypes lays it out."""
+    return ctypes.sizeof(StepConstants), tuple((name, getattr(StepConstants, name).offset)
+                                               for name, _ in StepConstants._fields_)
+
+
+def kernel_cache_dir() -> Path | None:
     """Where built kernels are kept: ``$RETINATORCH_CACHE_DIR``, else ``$XDG_CACHE_HOME/retinatorch``, else
-    ``~/.cache/retinatorch``."""
+    ``~/.cache/retinatorch``; None where neither variable is set and there is no usable home folder (the
+    loader then uses a private temporary folder for the process)."""
     if os.environ.get("RETINATORCH_CACHE_DIR"):
         return Path(os.environ["RETINATORCH_CACHE_DIR"])
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "retinatorch"
+    if os.environ.get("XDG_CACHE_HOME"):
+        return Path(os.environ["XDG_CACHE_HOME"]) / "retinatorch"
+    home = os.path.expanduser("~")
+    if home == "~" or not os.path.isabs(home) or home == os.path.sep:    # no HOME and no password entry
+        return None
+    return Path(home) / ".cache" / "retinatorch"
+
+
+def _uid() -> int | None:
+    return os.getuid() if hasattr(os, "getuid") else None
+
+
+def _unsafe(path: Path, *, folder: bool) -> str | None:
+    """Why ``path`` must not be trusted (a symbolic link, not a folder / regular file, another user's, group- or
+    world-writable), or None. ``os.lstat``: a symbolic link is refused, not followed."""
+    st = os.lstat(path)
+    if stat.S_ISLNK(st.st_mode):
+        return f"{path} is a symbolic link"
+    if folder and not stat.S_ISDIR(st.st_mode):
+        return f"{path} is not a folder"
+    if not folder and not stat.S_ISREG(st.st_mode):
+        return f"{path} is not a regular file"
+    uid = _uid()
+    if uid is None:                      # not POSIX: no owners or mode bits to check
+        return None
+    if st.st_uid != uid:
+        return f"{path} is owned by uid {st.st_uid}, not by this user (uid {uid})"
+    if st.st_mode & 0o022:
+        return f"{path} is group- or world-writable (mode {stat.S_IMODE(st.st_mode):o})"
+    return None
+
+
+def _make_private_dirs(folder: Path) -> None:
+    """Create ``folder`` and its missing parents with mode 0700 (``os.makedirs`` applies its mode to the last
+    one only)."""
+    missing = []
+    p = folder
+    while not os.path.lexists(p) and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    for p in reversed(missing):
+        try:
+            os.mkdir(p, _PRIVATE_MODE)
+        except FileExistsError:
+            continue
+        os.chmod(p, _PRIVATE_MODE)       # whatever the umask
+
+
+def _private_process_dir() -> Path:
+    """A fresh private folder (``tempfile.mkdtemp``, mode 0700) for this process, removed at exit."""
+    global _process_dir
+    with _process_dir_lock:
+        if _process_dir is None or _unsafe(_process_dir, folder=True) is not None:
+            _process_dir = Path(tempfile.mkdtemp(prefix="retinatorch-"))
+            atexit.register(shutil.rmtree, str(_process_dir), ignore_errors=True)
+        return _process_dir
+
+
+def _cache_folder() -> tuple:
+    """``(folder, None)``: a private folder to build in; or ``(None, why)`` where the configured one is refused."""
+    folder = kernel_cache_dir()
+    if folder is not None:
+        try:
+            _make_private_dirs(folder)
+        except OSError:
+            folder = None                # e.g. a read-only home: a private temporary folder instead
+    if folder is not None:
+        why = _unsafe(folder, folder=True)
+        if why is not None:
+            return None, why
+        if not os.access(folder, os.W_OK | os.X_OK):
+            folder = None
+    return (folder if folder is not None else _private_process_dir()), None
+
+
+class _BuildError(RuntimeError):
+    """The compiler failed (a second try would fail too)."""
 
 
 def _compiler() -> str | None:
+    """``$CXX`` where set (None where it names no executable), else the first of c++, g++, clang++ found."""
     cxx = os.environ.get("CXX")
     if cxx:
-        return shutil.which(cxx) or cxx
+        return shutil.which(cxx)
     for name in ("c++", "g++", "clang++"):
         found = shutil.which(name)
         if found:
@@ -67,7 +189,7 @@ def _compiler() -> str | None:
 
 def _flags(h_exp: int, n_exp: int) -> list:
     flags = ["-O3", "-std=c++17", "-ffp-contract=fast", "-fno-trapping-math", "-fPIC", "-shared",
-             f"-DHILL_H={h_exp}", f"-DHILL_N={n_exp}"]
+             f"-DHILL_H={h_exp}", f"-DHILL_N={n_exp}", f"-DRETINATORCH_KERNEL_VERSION={KERNEL_VERSION}"]
     # -fno-trapping-math lets the compiler if-convert the selects (the loop is branch-free and vectorises);
     # nothing here reads floating-point exception flags. AVX2/FMA only where torch found them on this CPU.
     if platform.machine().lower() in ("x86_64", "amd64") and \
@@ -76,49 +198,146 @@ def _flags(h_exp: int, n_exp: int) -> list:
     return flags
 
 
-def _build(compiler: str, flags: list, target: Path) -> None:
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
-    os.close(fd)
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _write_atomic(target: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=target.parent)
     try:
-        proc = subprocess.run([compiler, *flags, str(_SOURCE), "-o", tmp], capture_output=True, text=True,
-                              timeout=300)
-        if proc.returncode != 0:
-            raise RuntimeError(f"{compiler} exited with {proc.returncode}: {proc.stderr.strip()[-2000:]}")
-        os.replace(tmp, target)        # atomic: concurrent builds of the same key are harmless
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, target)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
 
 
-class ExponentialKernel:
-    """The loaded kernel for one pair of Hill exponents; call it through :meth:`integrate`."""
+def _build(compiler: str, flags: list, target: Path, manifest: Path, key: str) -> None:
+    """Compile into a temporary file beside ``target``, then move it in place and write its manifest (both
+    atomic: a concurrent build of the same key, or a crash, never leaves a partial file under either name)."""
+    fd, tmp = tempfile.mkstemp(prefix=".build-", suffix=".so", dir=target.parent)
+    os.close(fd)
+    try:
+        try:
+            proc = subprocess.run([compiler, *flags, str(_SOURCE), "-o", tmp], capture_output=True, text=True,
+                                  timeout=300)
+        except (OSError, subprocess.SubprocessError) as e:
+            raise _BuildError(f"{compiler} could not run: {type(e).__name__}: {e}") from None
+        if proc.returncode != 0:
+            raise _BuildError(f"{compiler} exited with {proc.returncode}: {proc.stderr.strip()[-2000:]}")
+        os.chmod(tmp, _PRIVATE_MODE)     # the linker may have made it group-writable under a lax umask
+        digest = _sha256(Path(tmp))
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    _write_atomic(manifest, json.dumps({"kernel_version": KERNEL_VERSION, "sha256": digest, "key": key},
+                                       indent=1).encode())
 
-    def __init__(self, path: Path):
+
+def _manifest_problem(target: Path, manifest: Path, key: str) -> str | None:
+    """Why the cached ``target`` must not be loaded (no or bad manifest, another version or key, a sha256
+    that differs from the file's), or None."""
+    try:
+        info = json.loads(manifest.read_text())
+    except FileNotFoundError:
+        return "no manifest"
+    except (OSError, ValueError) as e:
+        return f"unreadable manifest ({type(e).__name__}: {e})"
+    if not isinstance(info, dict):
+        return "malformed manifest"
+    if info.get("kernel_version") != KERNEL_VERSION:
+        return f"manifest says kernel version {info.get('kernel_version')!r}, expected {KERNEL_VERSION}"
+    if info.get("key") != key:
+        return f"manifest is for key {info.get('key')!r}, expected {key}"
+    if info.get("sha256") != _sha256(target):
+        return "the file's sha256 differs from the manifest's (truncated or modified)"
+    return None
+
+
+class ExponentialKernel:
+    """The loaded kernel for one pair of Hill exponents; call it through :meth:`integrate`.
+
+    Loading checks ``retinatorch_kernel_version()`` against :data:`KERNEL_VERSION`, that every entry point is
+    there, and that the C++ ``StepConstants`` has the layout of :class:`StepConstants` (size, names, offsets);
+    each failure raises a RuntimeError (OSError where the file is not a loadable library).
+    """
+
+    def __init__(self, path: Path, *, _alias: bool = False):
         self.path = Path(path)
-        lib = ctypes.CDLL(str(self.path))
-        if lib.retinatorch_kernel_version() != _VERSION:
-            raise RuntimeError(f"{self.path} is kernel version {lib.retinatorch_kernel_version()}, "
-                               f"expected {_VERSION}")
+        # the dynamic loader returns the library it already holds under the same name (ctypes never closes
+        # one), so a kernel rebuilt after a failed load in this process is loaded under another spelling of
+        # its path (folder/./name)
+        name = os.path.join(str(self.path.parent), ".", self.path.name) if _alias else str(self.path)
+        lib = ctypes.CDLL(name)
         i64, ptr, f64 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double
-        self._fns = {}
-        for dtype, name in ((torch.float64, "retinatorch_exponential_f64"),
-                            (torch.float32, "retinatorch_exponential_f32")):
-            fn = getattr(lib, name)
+        try:
+            version_fn = lib.retinatorch_kernel_version
+            layout_fns = (lib.retinatorch_constants_size, lib.retinatorch_constants_count,
+                          lib.retinatorch_constants_name, lib.retinatorch_constants_offset)
+            fns = {dtype: getattr(lib, name) for dtype, name in ((torch.float64, "retinatorch_exponential_f64"),
+                                                                 (torch.float32, "retinatorch_exponential_f32"))}
+        except AttributeError as e:
+            raise RuntimeError(f"{self.path} lacks an entry point ({e})") from None
+        version_fn.restype = ctypes.c_int
+        if version_fn() != KERNEL_VERSION:
+            raise RuntimeError(f"{self.path} is kernel version {version_fn()}, expected {KERNEL_VERSION}")
+        size_fn, count_fn, name_fn, offset_fn = layout_fns
+        size_fn.restype = count_fn.restype = offset_fn.restype = i64
+        name_fn.restype, name_fn.argtypes, offset_fn.argtypes = ctypes.c_char_p, [i64], [i64]
+        count = count_fn()
+        self.constants_layout = (int(size_fn()), tuple(
+            (name_fn(i).decode(), int(offset_fn(i))) for i in range(count)))
+        if self.constants_layout != _constants_layout():
+            raise RuntimeError(f"{self.path}: the C++ StepConstants layout {self.constants_layout} differs from "
+                               f"the ctypes one {_constants_layout()}")
+        for fn in fns.values():
             fn.argtypes = [i64, i64, ptr, i64, ptr, i64, ptr, i64, ptr, i64, ptr, i64, f64]
-            fn.restype = ctypes.c_int64
-            self._fns[dtype] = fn
+            fn.restype = i64
+        self._fns = fns
         self._lib = lib
 
+    def __reduce__(self):              # a copy (deepcopy, pickle) loads the library again
+        return (ExponentialKernel, (self.path,))
+
     def supports(self, rate: torch.Tensor) -> bool:
+        """Whether the kernel takes ``rate``'s device and dtype (CPU, float32 or float64)."""
         return rate.device.type == "cpu" and rate.dtype in self._fns
 
-    def integrate(self, state: torch.Tensor, rate_t: torch.Tensor, out: torch.Tensor, table: torch.Tensor,
-                  max_change: float | None, threads: int | None = None) -> int:
+    @staticmethod
+    def pack_constants(constants: Sequence[Mapping[str, float]]):
+        """A ctypes array of :class:`StepConstants`, each field filled by name from one mapping per substep
+        count (name -> value, exactly the names of :class:`StepConstants`)."""
+        names = [name for name, _ in StepConstants._fields_]
+        if isinstance(constants, Mapping) or len(constants) == 0:
+            raise ValueError("constants must be a non-empty sequence of mappings (one per substep count), got "
+                             f"{type(constants).__name__} of length {len(constants)}")
+        packed = (StepConstants * len(constants))()
+        for i, values in enumerate(constants):
+            if not isinstance(values, Mapping):
+                raise TypeError(f"constants[{i}] must be a mapping of name -> value, got {type(values).__name__}")
+            missing, extra = sorted(set(names) - set(values)), sorted(set(values) - set(names))
+            if missing or extra:
+                raise ValueError(f"constants[{i}] must have exactly the fields {names}, got missing {missing} "
+                                 f"and unknown {extra}")
+            for name in names:
+                setattr(packed[i], name, float(values[name]))
+        return packed
+
+    def integrate(self, state: torch.Tensor, rate_t: torch.Tensor, out: torch.Tensor,
+                  constants: Sequence[Mapping[str, float]], max_change: float | None,
+                  threads: int | None = None) -> int:
         """Advance ``state (6, N)`` (r, P, Ca, Ca_slow, g, u; updated in place) through the ``T - 1`` steps of
         ``rate_t (T, N)`` (row ``k`` holds on step ``k``), writing the currents after each step to
-        ``out[1:] (T, N)``; ``table (M, 20)`` float64 holds the step constants for 1 .. M substeps
-        (:data:`retinatorch.photocurrent.solvers._CONSTANTS` order). Every tensor must be contiguous in
-        its rows and of one dtype (``table`` float64); ``max_change`` None disables the substep check.
+        ``out[1:] (T, N)``; ``constants`` holds the step constants for 1 .. M substeps, one mapping name ->
+        value each (as :func:`retinatorch.photocurrent.solvers._step_constants` gives them; packed by name
+        with :meth:`pack_constants`). Every tensor must be contiguous in its rows and of one dtype;
+        ``max_change`` None disables the substep check.
         Returns 0 where every rate it read (rows ``0 .. T-2``) is finite and non-negative, else a positive
         count (of threads that may have read one; a rate so large that the opsin state overflows counts too):
         the kernel checks the rates in its loop, so the caller need not scan the input first, and checks them
@@ -131,14 +350,12 @@ class ExponentialKernel:
                                  f"{tuple(t.shape)} {t.dtype} strides {t.stride()}")
         if rate_t.stride(-1) != 1 and n > 1:
             raise ValueError(f"rate_t must have unit column stride, got strides {rate_t.stride()}")
-        if table.dtype != torch.float64 or not table.is_contiguous() or table.shape[-1] != _N_CONSTANTS:
-            raise ValueError(f"table must be a contiguous (M, {_N_CONSTANTS}) float64 tensor, got "
-                             f"{tuple(table.shape)} {table.dtype}")
+        packed = self.pack_constants(constants)
         if T < 2 or n == 0:
             return 0
         mc = -1.0 if max_change is None else float(max_change)
         args = (T - 1, rate_t.data_ptr(), rate_t.stride(0), out.data_ptr(), out.stride(0), state.data_ptr(),
-                state.stride(0), table.data_ptr(), table.shape[0], mc)
+                state.stride(0), ctypes.addressof(packed), len(packed), mc)
         workers = max(1, min(threads or torch.get_num_threads(), n // _MIN_CONES_PER_THREAD))
         if workers == 1:
             return int(fn(0, n, None, *args))
@@ -164,10 +381,16 @@ class ExponentialKernel:
 
 
 def load_exponential_kernel(h_exp: float, n_exp: float, *, warn: bool = True) -> ExponentialKernel | None:
-    """Build (once per cache directory) and load the kernel for Hill exponents ``h_exp`` and ``n_exp``.
+    """Build (once per cache folder) and load the kernel for Hill exponents ``h_exp`` and ``n_exp``.
 
-    Returns None (with a warning unless ``warn=False``) where the exponents are not small positive integers,
-    no C++ compiler is found, or the build fails; the caller then runs the torch path.
+    Args:
+        h_exp, n_exp: the Hill exponents (integers in 1..8; they are compiled in).
+        warn: warn where the kernel is unavailable (exponents, no compiler, a failed build).
+
+    Returns:
+        The kernel, or None where it is unavailable; the caller then runs the torch path. A cache folder or
+        cached file refused as unsafe (module docstring) always warns, whatever ``warn``. A cached kernel
+        whose manifest, checksum, version, entry points or constants layout do not match is rebuilt once.
     """
     def fail(why):
         if warn:
@@ -175,29 +398,46 @@ def load_exponential_kernel(h_exp: float, n_exp: float, *, warn: bool = True) ->
                           RuntimeWarning, stacklevel=3)
         return None
 
+    def refuse(why):
+        warnings.warn(f"the native photocurrent kernel's cache is refused ({why}); using the torch path. The "
+                      "cache must be a folder and files of yours, not symbolic links, not writable by group or "
+                      "others (chmod go-w), or set RETINATORCH_CACHE_DIR to such a folder", RuntimeWarning,
+                      stacklevel=3)
+        return None
+
     if not (float(h_exp).is_integer() and float(n_exp).is_integer() and 1 <= h_exp <= 8 and 1 <= n_exp <= 8):
         return fail(f"the Hill exponents must be integers in 1..8, got h={h_exp}, n={n_exp}")
     compiler = _compiler()
     if compiler is None:
-        return fail("no C++ compiler: set CXX or install g++ or clang++")
+        where = f"CXX={os.environ['CXX']!r} is not an executable" if os.environ.get("CXX") else \
+            "install g++ or clang++, or set CXX"
+        return fail(f"no C++ compiler found: {where}")
     flags = _flags(int(h_exp), int(n_exp))
     key = hashlib.sha256("\0".join([_SOURCE.read_text(), compiler, *flags]).encode()).hexdigest()[:20]
-    name = f"photocurrent_exponential_{key}.so"
-    user = getattr(os, "getuid", lambda: "user")()
-    # the cache directory, else (read-only home, say) a per-user folder in the system's temporary directory
-    folders = (kernel_cache_dir(), Path(tempfile.gettempdir()) / f"retinatorch-{user}")
-    for folder in folders:
-        target = folder / name
+    try:
+        folder, why = _cache_folder()
+    except OSError as e:                      # not even a private temporary folder
+        return fail(f"no cache folder: {type(e).__name__}: {e}")
+    if folder is None:
+        return refuse(why)
+    target = folder / f"photocurrent_exponential_{key}.so"
+    manifest = target.with_suffix(".json")
+    problem, loaded = None, False
+    for attempt in range(2):      # the cached kernel, else (missing, stale or corrupt) one rebuild
         try:
-            if not target.exists():
-                try:
-                    folder.mkdir(parents=True, exist_ok=True)
-                except OSError:
-                    continue
-                if not os.access(folder, os.W_OK):
-                    continue
-                _build(compiler, flags, target)
-            return ExponentialKernel(target)
-        except (OSError, RuntimeError, subprocess.SubprocessError) as e:
-            return fail(f"{type(e).__name__}: {e}")
-    return fail(f"none of {[str(f) for f in folders]} is writable")
+            for path in (target, manifest):
+                if os.path.lexists(path):
+                    why = _unsafe(path, folder=False)
+                    if why is not None:
+                        return refuse(why)
+            if attempt or not os.path.lexists(target):
+                _build(compiler, flags, target, manifest, key)
+            problem = _manifest_problem(target, manifest, key)     # before the file is mapped
+            if problem is None:
+                alias, loaded = loaded, True
+                return ExponentialKernel(target, _alias=alias)
+        except _BuildError as e:
+            return fail(str(e))
+        except (OSError, RuntimeError) as e:  # unwritable folder, not a library, entry points, version, layout
+            problem = f"{type(e).__name__}: {e}"
+    return fail(f"the kernel rebuilt in {folder} is unusable ({problem})")

@@ -8,16 +8,42 @@ point), ``"dark"`` starts in darkness, or pass a state tensor ``(B, N, 5)``.
 Methods: ``"exponential"`` (default; exact for the linear stages, a second-order exponential scheme for the rest,
 stable at any light level at dt = 1 ms, see :mod:`retinatorch.photocurrent.solvers`), or any
 torchdiffeq method (``"dopri5"``, ``"rk4"``, ``"euler"``, ...) with ``rtol``/``atol``; ``adjoint=True``
-uses ``torchdiffeq.odeint_adjoint`` (torchdiffeq methods only). ``compile=True`` builds native code for the
-exponential method: for CPU inference (no gradient, float32/float64, one substep) a C++ kernel
-(:mod:`retinatorch.photocurrent.native`, compiled once per machine in a few seconds and cached), which also
-checks the rates' values inside its loop; otherwise (gradients, GPU) the steps go through
-``torch.compile``, 8 steps per call. Each falls back, with a warning, to the next (kernel → torch.compile →
-eager) where it cannot be built.
+uses ``torchdiffeq.odeint_adjoint`` (torchdiffeq methods only).
 ``noise=True`` adds Angueyra & Rieke photocurrent noise (:mod:`retinatorch.photocurrent.noise`).
+
+Backends (``backend=``, exponential method only; torchdiffeq methods run eagerly and take ``"auto"`` or
+``"eager"``). Each call's backend is decided in one place, :meth:`PhotocurrentODE.resolve_backend`, from the
+layer's settings and the call's input; :attr:`PhotocurrentODE.backend_in_use` reports the one the last call used.
+
+============  ===============================================================================================
+``backend``   what a call runs on
+============  ===============================================================================================
+``"auto"``    (default) ``"native"`` where the call is CPU inference the kernel serves (no gradient,
+              float32/float64, one substep) and the kernel can be built (lazily, on the first such call);
+              otherwise ``"eager"``. No warning when it falls back: ``backend_in_use`` says which ran.
+``"eager"``   the torch implementation (:func:`~retinatorch.photocurrent.solvers.exponential_integrate`);
+              any device, dtype, gradients.
+``"compile"`` the same steps through ``torch.compile``, 8 steps per call (compiled on first use; for
+              gradients and GPUs). Where compilation fails: a warning, eager from then on (not retried).
+``"native"``  the C++ kernel (:mod:`retinatorch.photocurrent.native`; built once per machine in about two
+              seconds, cached): CPU inference in float32/float64 with one substep; it also checks the rates'
+              values inside its loop. A call it cannot serve (a gradient, another device or dtype) raises a
+              ValueError saying why; where the kernel cannot be built (no compiler, a refused cache):
+              a warning, eager.
+============  ===============================================================================================
+
+All backends give the same currents: ``"compile"`` to round-off, ``"native"`` to 1e-9 pA in float64 on plain
+steps (tested); at the onset of a bright step the kernel decides the redone step's substeps per cone, the torch
+paths for all cones of a call at once, so mixed populations differ there within the scheme's accuracy (both
+within 0.5% of the dark current of LSODA).
+
+``compile=True`` (deprecated: use ``backend=``) keeps its old meaning: the kernel for CPU inference, otherwise
+``torch.compile``, otherwise eager, each fallback with a warning. It combines with ``backend="auto"`` (the
+default) or ``"compile"`` only; with ``"eager"`` or ``"native"`` it raises.
 """
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -25,27 +51,66 @@ import torch
 from torch import nn
 
 from .. import _checks
-from .biophys import PRESETS, BiophysicalRHS, PhotocurrentParams
+from .._cache import DerivedCache
+from .biophys import PARAM_NAMES, PRESETS, BiophysicalRHS, PhotocurrentParams
 from .native import load_exponential_kernel
 from .noise import photocurrent_noise
 from .solvers import TORCHDIFFEQ_METHODS, _chunk, _step, exponential_integrate, torchdiffeq_integrate
 
-__all__ = ["PhotocurrentODE", "PhotocurrentODEDefaults"]
+__all__ = ["PhotocurrentODE", "PhotocurrentODEDefaults", "BACKENDS"]
+
+#: The values of ``backend=`` (module docstring).
+BACKENDS = ("auto", "eager", "compile", "native")
 
 
 @dataclass(frozen=True)
 class PhotocurrentODEDefaults:
-    """Every default of :class:`PhotocurrentODE`, in one place."""
+    """Every default of :class:`PhotocurrentODE`, in one place; pass an instance as the layer's ``params`` to
+    change several at once (keywords given to the layer override it).
 
-    params: str = "foveal"
+    Attributes:
+        params: the biophysical parameters: ``"foveal"``, ``"peripheral"`` or a :class:`PhotocurrentParams`.
+        method: ``"exponential"`` or a torchdiffeq method name.
+        rtol: relative tolerance of adaptive torchdiffeq methods.
+        atol: absolute tolerance of adaptive torchdiffeq methods (pA-scale state units).
+        adjoint: torchdiffeq's adjoint for gradients (torchdiffeq methods only).
+        learnable: names of parameters to make ``nn.Parameter`` s.
+        substeps: exponential-method substeps per input step.
+        max_pde_change: relative PDE change within a step above which the step is redone with more substeps;
+            None: fixed substeps.
+        backend: ``"auto"``, ``"eager"``, ``"compile"`` or ``"native"`` (module docstring).
+        compile: deprecated alias (module docstring); use ``backend``.
+        noise: add photocurrent noise.
+
+    Example:
+        >>> PhotocurrentODEDefaults(params="peripheral", backend="eager").backend
+        'eager'
+    """
+
+    params: str | PhotocurrentParams = "foveal"
     method: str = "exponential"
     rtol: float = 1e-6
     atol: float = 1e-8
+    adjoint: bool = False
+    learnable: tuple = ()
     substeps: int = 1
-    max_pde_change: float = 0.1
+    max_pde_change: float | None = 0.1
+    backend: str = "auto"
+    compile: bool = False
+    noise: bool = False
 
 
 DEFAULTS = PhotocurrentODEDefaults()
+
+
+class _FromDefaults:
+    """The default of an argument for which None has a meaning of its own (``max_pde_change``)."""
+
+    def __repr__(self) -> str:
+        return "<from PhotocurrentODEDefaults>"
+
+
+FROM_DEFAULTS = _FromDefaults()
 
 
 def resolve_params(params) -> PhotocurrentParams:
@@ -53,7 +118,8 @@ def resolve_params(params) -> PhotocurrentParams:
         return params
     if isinstance(params, str) and params in PRESETS:
         return PRESETS[params]
-    raise ValueError(f"params must be 'foveal', 'peripheral' or a PhotocurrentParams, got {params!r}")
+    raise ValueError(f"params must be 'foveal', 'peripheral', a PhotocurrentParams or a defaults dataclass, "
+                     f"got {params!r}")
 
 
 def check_rate(rate, name: str = "rate", *, values: bool = True) -> torch.Tensor:
@@ -67,57 +133,205 @@ def check_rate(rate, name: str = "rate", *, values: bool = True) -> torch.Tensor
     return rate
 
 
+def _integer_exponents(p: PhotocurrentParams) -> bool:
+    return all(float(e).is_integer() and 1 <= e <= 8 for e in (p.h, p.n))
+
+
 class PhotocurrentODE(nn.Module):
-    """Biophysical cone photocurrents (module docstring).
+    """Biophysical cone photocurrents (module docstring: model, time grid, methods, backends).
+
+    Every keyword left at its default (None) takes its value from :class:`PhotocurrentODEDefaults`: the
+    dataclass passed as ``params``, else the module's defaults.
 
     Args:
-        params: ``"foveal"``, ``"peripheral"`` or a :class:`PhotocurrentParams`.
+        params: the biophysical parameters, ``"foveal"``, ``"peripheral"`` or a :class:`PhotocurrentParams`;
+            or a :class:`PhotocurrentODEDefaults`, whose ``params`` then names them and whose other fields
+            replace the defaults.
         method: ``"exponential"`` or a torchdiffeq method name.
         rtol, atol: tolerances for adaptive torchdiffeq methods.
         adjoint: use torchdiffeq's adjoint for gradients (torchdiffeq methods only).
         learnable: parameter names (``"sigma"``, ``"gain"``, ...) to make ``nn.Parameter`` s.
         substeps: exponential-method substeps per input step (accuracy/speed trade).
         max_pde_change: redo a step with more substeps where the PDE activity changes by more than this
-            (relative) within it, as at the onset of bright steps; None: fixed substeps.
-        compile: native code for the exponential method: the C++ kernel for CPU inference, ``torch.compile``
-            for gradients and other devices (module docstring); same currents as eager mode (tested).
+            (relative) within it, as at the onset of bright steps; None: fixed substeps (so its default is a
+            marker, not None).
+        backend: ``"auto"``, ``"eager"``, ``"compile"`` or ``"native"`` (module docstring's table); only the
+            exponential method has backends.
+        compile: deprecated alias: ``compile=True`` is the old behaviour (kernel for CPU inference, else
+            ``torch.compile``, else eager, with warnings); use ``backend``.
         noise: add photocurrent noise (needs a ``generator`` for reproducibility).
+
+    Attributes:
+        backend: the requested backend (one of :data:`BACKENDS`).
+        backend_in_use: the backend the last forward call ran on (``"eager"``, ``"compile"`` or ``"native"``);
+            None before the first call.
+
+    Raises:
+        ValueError: an unknown method or backend; a backend other than ``"auto"``/``"eager"`` for a torchdiffeq
+            method; ``backend="native"`` with non-integer Hill exponents or ``substeps > 1``; ``compile=True``
+            with ``backend="eager"`` or ``"native"``.
 
     Shape:
         ``(B, T, N)`` R*/s -> ``(B, T, N)`` pA.
 
     Example:
-        >>> ode = PhotocurrentODE(params="foveal")
+        >>> ode = PhotocurrentODE("foveal")
+        >>> ode.backend_in_use is None
+        True
         >>> ode(torch.full((1, 100, 3), 1e4), dt_s=1e-3).shape
         torch.Size([1, 100, 3])
+        >>> ode.backend_in_use in ("native", "eager")      # "native" where a C++ compiler is found
+        True
+        >>> ode(torch.full((1, 100, 3), 1e4, requires_grad=True), dt_s=1e-3).requires_grad, ode.backend_in_use
+        (True, 'eager')
+        >>> PhotocurrentODE(PhotocurrentODEDefaults(params="peripheral", backend="eager")).backend
+        'eager'
     """
 
-    def __init__(self, *, params=DEFAULTS.params, method: str = DEFAULTS.method, rtol: float = DEFAULTS.rtol,
-                 atol: float = DEFAULTS.atol, adjoint: bool = False, learnable=(), substeps: int = DEFAULTS.substeps,
-                 max_pde_change: float | None = DEFAULTS.max_pde_change, compile: bool = False, noise: bool = False):
+    def __init__(self, params=None, *, method: str | None = None, rtol: float | None = None,
+                 atol: float | None = None, adjoint: bool | None = None, learnable=None, substeps: int | None = None,
+                 max_pde_change=FROM_DEFAULTS, backend: str | None = None, compile: bool | None = None,
+                 noise: bool | None = None):
         super().__init__()
-        self.params = resolve_params(params)
+        defaults = params if isinstance(params, PhotocurrentODEDefaults) else DEFAULTS
+
+        def pick(value, name):
+            return getattr(defaults, name) if value is None else value
+
+        initial = resolve_params(defaults.params if params is None or params is defaults else params)
+        method = pick(method, "method")
         if method != "exponential" and method not in TORCHDIFFEQ_METHODS:
             raise ValueError(f"method must be 'exponential' or one of {list(TORCHDIFFEQ_METHODS)}, got {method!r}")
+        adjoint = bool(pick(adjoint, "adjoint"))
         if adjoint and method == "exponential":
             raise ValueError("adjoint=True needs a torchdiffeq method (e.g. method='rk4' or 'dopri5'); the "
                              "exponential method backpropagates directly")
         self.method = method
-        self.rtol = _checks.check_positive_scalar(rtol, "rtol")
-        self.atol = _checks.check_positive_scalar(atol, "atol")
-        self.adjoint = bool(adjoint)
-        if int(substeps) < 1:
-            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        self.rtol = _checks.check_positive_scalar(pick(rtol, "rtol"), "rtol")
+        self.atol = _checks.check_positive_scalar(pick(atol, "atol"), "atol")
+        self.adjoint = adjoint
+        substeps = pick(substeps, "substeps")
+        if isinstance(substeps, bool) or not isinstance(substeps, (int, float)):
+            raise TypeError(f"substeps must be an integer, got {type(substeps).__name__}")
+        if not (math.isfinite(substeps) and substeps == int(substeps) and substeps >= 1):
+            raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
         self.substeps = int(substeps)
+        if max_pde_change is FROM_DEFAULTS:
+            max_pde_change = defaults.max_pde_change
         self.max_pde_change = None if max_pde_change is None else _checks.check_positive_scalar(
             max_pde_change, "max_pde_change")
-        self.noise = bool(noise)
-        self.rhs = BiophysicalRHS(self.params, learnable=tuple(learnable))
-        compiled = compile and method == "exponential"
-        self._compiled_chunk = torch.compile(_chunk, dynamic=False) if compiled else None
-        self._compiled_step = torch.compile(_step, dynamic=False) if compiled else None   # onset redo steps
-        # CPU inference: the C++ kernel (built here, once per machine); None where it cannot be built
-        self._native = load_exponential_kernel(self.params.h, self.params.n) if compiled else None
+        self.noise = bool(pick(noise, "noise"))
+        self.rhs = BiophysicalRHS(initial, learnable=tuple(pick(learnable, "learnable")))
+        self._derived = DerivedCache()
+
+        backend = pick(backend, "backend")
+        if not isinstance(backend, str):
+            raise TypeError(f"backend must be a str, one of {list(BACKENDS)}, got {type(backend).__name__}")
+        _checks.check_choice(backend, "backend", BACKENDS)
+        legacy = bool(pick(compile, "compile"))
+        if legacy:
+            warnings.warn("PhotocurrentODE(compile=True) is deprecated: pass backend='auto' (the C++ kernel for "
+                          "CPU inference, else eager), 'native' or 'compile'", DeprecationWarning, stacklevel=2)
+            if backend not in ("auto", "compile"):
+                raise ValueError(f"compile=True (deprecated) conflicts with backend={backend!r}: pass backend= "
+                                 "alone")
+        if method != "exponential" and backend not in ("auto", "eager"):
+            raise ValueError(f"backend={backend!r} needs method='exponential' (only the exponential method has "
+                             f"compiled and native backends); method={method!r} takes backend='auto' or 'eager'")
+        if backend == "native" and not _integer_exponents(self.params):
+            raise ValueError("backend='native' compiles integer Hill exponents in 1..8, got "
+                             f"h={self.params.h}, n={self.params.n}: use backend='compile' or 'eager'")
+        if backend == "native" and self.substeps != 1:
+            raise ValueError(f"backend='native' runs one substep per input step, got substeps={self.substeps}: "
+                             "use backend='compile' or 'eager'")
+        self.backend = backend
+        #: deprecated ``compile=True`` (exponential method, backend "auto"): kernel, else torch.compile, else eager
+        self._legacy_compile = legacy and backend == "auto" and method == "exponential"
+        self.backend_in_use: str | None = None
+        self._reset_runtime()
+
+    def _reset_runtime(self) -> None:
+        """Forget what is built at run time (the kernel, the compiled functions, a compile failure)."""
+        self._native = None            # the loaded kernel (an ExponentialKernel), once tried
+        self._native_tried = False
+        self._compiled_chunk = None    # torch.compile'd solvers._chunk and _step (onset redo steps)
+        self._compiled_step = None
+        self._compile_failed = False
+
+    def __getstate__(self):
+        # copies (deepcopy, pickle) rebuild the kernel and compiled functions on first use
+        state = self.__dict__.copy()
+        state.update(_native=None, _native_tried=False, _compiled_chunk=None, _compiled_step=None,
+                     _compile_failed=False)
+        return state
+
+    def _kernel(self, warn: bool):
+        """The C++ kernel, built and loaded on first need (once per layer; None where it cannot be)."""
+        exponents = (self.params.h, self.params.n)
+        if self._native_tried != exponents:     # the kernel is compiled for the Hill exponents: follow them
+            self._native_tried = exponents
+            self._native = load_exponential_kernel(*exponents, warn=warn)
+        return self._native
+
+    @property
+    def params(self) -> PhotocurrentParams:
+        """The biophysical parameters this layer holds now (its ``rhs`` buffers and parameters, so they follow
+        ``load_state_dict``, in-place edits and training)."""
+        tensors = tuple(getattr(self.rhs, name) for name in PARAM_NAMES)
+        return self._derived.get("params", tensors, lambda: PhotocurrentParams(
+            **{name: float(t.detach()) for name, t in zip(PARAM_NAMES, tensors)}))
+
+    def _native_refusal(self, rate: torch.Tensor, needs_grad: bool) -> str | None:
+        """Why the kernel cannot serve a call on ``rate`` ("this call ..."), or None."""
+        if needs_grad:
+            return "this call needs gradients"
+        if rate.device.type != "cpu":
+            return f"this call's rate is on {rate.device}"
+        if rate.dtype not in (torch.float32, torch.float64):
+            return f"this call's rate is {rate.dtype}"
+        if self.substeps != 1:
+            return f"this layer has substeps={self.substeps}"
+        if not _integer_exponents(self.params):
+            return f"this layer's Hill exponents are h={self.params.h}, n={self.params.n}, not integers in 1..8"
+        return None
+
+    def resolve_backend(self, rate: torch.Tensor, *, needs_grad: bool | None = None) -> str:
+        """The backend a forward call on ``rate`` runs on (module docstring's table): the one place it is decided.
+
+        Args:
+            rate: the call's input ``(B, T, N)`` (only its device, dtype and ``requires_grad`` are read).
+            needs_grad: whether the call records gradients; None: grad mode is on and ``rate`` or a parameter
+                of the layer requires grad (``forward`` also counts an initial state that does).
+
+        Returns:
+            ``"eager"``, ``"compile"`` or ``"native"``. May build the kernel (first call with ``"auto"`` or
+            ``"native"`` that it serves, and with deprecated ``compile=True``).
+
+        Raises:
+            ValueError: ``backend="native"`` and a call it cannot serve (gradients, a device other than the
+                CPU, a dtype other than float32/float64), saying why and what to use instead.
+        """
+        if self.method != "exponential":
+            return "eager"
+        if needs_grad is None:
+            needs_grad = torch.is_grad_enabled() and (rate.requires_grad or
+                                                      any(p.requires_grad for p in self.parameters()))
+        refusal = self._native_refusal(rate, needs_grad)
+        if self.backend == "eager":
+            return "eager"
+        if self.backend == "compile":
+            return "eager" if self._compile_failed else "compile"
+        if self.backend == "native":
+            if refusal is not None:
+                raise ValueError(f"backend='native' serves CPU inference in float32/float64 with one substep; "
+                                 f"{refusal}: use backend='compile' or 'eager' (or 'auto', which picks)")
+            return "native" if self._kernel(warn=True) is not None else "eager"
+        if self._legacy_compile:       # compile=True: kernel, else torch.compile, else eager (with warnings)
+            if refusal is None and self._kernel(warn=True) is not None:
+                return "native"
+            return "eager" if self._compile_failed else "compile"
+        # auto: silent fallbacks (backend_in_use tells)
+        return "native" if refusal is None and self._kernel(warn=False) is not None else "eager"
 
     def steady_state(self, rate) -> tuple:
         """Fixed point for constant ``rate`` (any shape): ``(state (..., 5), current (...))``."""
@@ -136,11 +350,28 @@ class PhotocurrentODE(nn.Module):
 
     def forward(self, rate: torch.Tensor, *, dt_s: float, initial="steady",
                 generator: torch.Generator | None = None) -> torch.Tensor:
-        # with the native kernel, the rates' values are checked inside its loop (one pass over the input fewer)
-        native = self._native is not None          # set only for method="exponential" with compile=True
-        check_rate(rate, values=not native)
+        """Currents for isomerisation rates ``rate`` (R*/s) held over steps of ``dt_s`` seconds.
+
+        Args:
+            rate: ``(B, T, N)`` R*/s, finite and non-negative.
+            dt_s: the step (s).
+            initial: ``"steady"``, ``"dark"`` or a state ``(B, N, 5)``.
+            generator: for the noise (``noise=True``).
+
+        Returns:
+            ``(B, T, N)`` pA; sets :attr:`backend_in_use`.
+        """
+        check_rate(rate, values=False)
+        needs_grad = torch.is_grad_enabled() and (
+            rate.requires_grad or (isinstance(initial, torch.Tensor) and initial.requires_grad)
+            or any(p.requires_grad for p in self.parameters()))
+        backend = self.resolve_backend(rate, needs_grad=needs_grad)
+        native = backend == "native"
+        # the native kernel checks the rates' values inside its loop (one pass over the input fewer)
         if native:
             _checks.check_finite_within(rate[:, 0], "rate", 0.0)    # the first step sets the initial state
+        else:
+            _checks.check_finite_within(rate, "rate", 0.0)
         dt = _checks.check_positive_scalar(dt_s, "dt_s")
         b, T, n = rate.shape
         if isinstance(initial, str):
@@ -156,22 +387,31 @@ class PhotocurrentODE(nn.Module):
             _checks.check_finite(state0, "initial")
         state0 = state0.to(rate.dtype)
         if self.method == "exponential":
-            kw = dict(substeps=self.substeps, max_pde_change=self.max_pde_change)
+            kw = dict(substeps=self.substeps, max_pde_change=self.max_pde_change, time_dim=1)
             out = None
-            if self._compiled_chunk is not None:
+            if backend == "compile":
+                if self._compiled_chunk is None:
+                    self._compiled_chunk = torch.compile(_chunk, dynamic=False)
+                    self._compiled_step = torch.compile(_step, dynamic=False)
                 try:
                     out = exponential_integrate(self.rhs, state0, rate, dt, chunk_fn=self._compiled_chunk,
-                                                step_fn=self._compiled_step, time_dim=1, native=self._native,
-                                                check_rates=native, **kw)
+                                                step_fn=self._compiled_step, **kw)
                 except ValueError:
                     raise
                 except Exception as e:  # compilation needs a C++ toolchain; eager mode gives the same result
-                    warnings.warn(f"torch.compile failed ({type(e).__name__}: {e}); running eagerly")
-            if out is None:
-                out = exponential_integrate(self.rhs, state0, rate, dt, time_dim=1, check_rates=native, **kw)
+                    self._compile_failed = True         # not retried on later calls
+                    warnings.warn(f"torch.compile failed ({type(e).__name__}: {e}); running eagerly from now on",
+                                  RuntimeWarning, stacklevel=2)
+                    backend = "eager"
+            if backend == "native":
+                out = exponential_integrate(self.rhs, state0, rate, dt, native=self._native, check_rates=True,
+                                            **kw)
+            elif out is None:
+                out = exponential_integrate(self.rhs, state0, rate, dt, **kw)
         else:
             out = torchdiffeq_integrate(self.rhs, state0, rate.transpose(1, 2), dt, method=self.method,
                                         rtol=self.rtol, atol=self.atol, adjoint=self.adjoint).transpose(1, 2)
+        self.backend_in_use = backend
         # the exponential scheme carries a non-finite value forward to the last step (every update is a
         # combination of the previous state), so its last row is checked; other methods are checked whole
         checked = out[:, -1] if self.method == "exponential" else out
@@ -185,4 +425,4 @@ class PhotocurrentODE(nn.Module):
         return out
 
     def extra_repr(self) -> str:
-        return f"method={self.method!r}, substeps={self.substeps}, params={self.params}"
+        return f"method={self.method!r}, backend={self.backend!r}, substeps={self.substeps}, params={self.params}"

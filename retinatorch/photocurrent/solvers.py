@@ -53,6 +53,8 @@ def _linear_pair_coefficients(sigma: float, phi: float, h: float) -> tuple:
     return es, ef, cross, (1 - ef) / phi, cross_int
 
 
+#: The names of the step constants (:func:`_step_constants`); the torch path unpacks them from a tensor in this
+#: order, the C++ kernel takes them by name (:class:`retinatorch.photocurrent.native.StepConstants`).
 _CONSTANTS = ("r_es", "r_x", "p_ef", "p_r", "p_x", "p_0", "i_p", "i_r", "i_x", "i_0", "s_max_h", "inv_kgc",
               "inv_cd", "ca_e_h", "ca_u_h", "ca_e", "ca_u", "cs_e", "cs_1me", "k")
 
@@ -112,37 +114,45 @@ def _chunk(r, pde, ca, cs, g, u, xs, c, h_exp: float, n_exp: float, max_change: 
     return r, pde, ca, cs, g, u, currents, worst
 
 
-def _constants(rhs: BiophysicalRHS, like: torch.Tensor, h) -> torch.Tensor:
-    """The step constants as a float64 tensor ``(20,)`` for a step ``h``, or ``(M, 20)`` for a sequence of
-    steps (differentiable in learned parameters except the decay rates; plain floats when nothing is
-    learned, so a table of substep constants costs microseconds)."""
+def _step_constants(rhs: BiophysicalRHS, steps, *, learned: bool, device=None) -> list:
+    """The step constants for each step length in ``steps`` (s): one dict per step, name (:data:`_CONSTANTS`) ->
+    value; plain floats, or float64 tensors carrying the gradient of the learned parameters (``learned``)."""
     for x in ("sigma", "phi", "beta", "beta_slow", "h", "n"):
         if isinstance(getattr(rhs, x), torch.nn.Parameter):
             raise ValueError("the exponential method precomputes decay factors from sigma, phi, beta and "
                              "beta_slow and fixes the exponents h and n: learn those with a torchdiffeq method")
-    f64 = torch.empty((), dtype=torch.float64, device=like.device)
-    learned = any(p.requires_grad for p in rhs.parameters())
-    scalar = (lambda t: t) if learned else float  # noqa: E731
+    f64 = torch.empty((), dtype=torch.float64, device=device)
+    scalar = (lambda t: t) if learned else float
     val = lambda name: scalar(rhs.p(name, f64))  # noqa: E731
     sigma, phi, beta, beta_slow = (float(getattr(rhs, x)) for x in ("sigma", "phi", "beta", "beta_slow"))
     q, s_max = (scalar(v) for v in rhs.derived(f64))
     gos, eta, k, inv_kgc, inv_cd = val("gain") / sigma, val("eta"), val("k"), 1 / val("k_gc"), 1 / val("c_dark")
     qkb = q * k / beta
     rows = []
-    for step in ([h] if isinstance(h, (int, float)) else list(h)):
+    for step in steps:
         es, ef, cross, omf, ci = _linear_pair_coefficients(sigma, phi, step)
         # R(h) = R es + x G/σ (1 - es);  P(h) = P_inf (1 - ef) + P ef + (R - R_inf) cross;
         # ∫P = P_inf (h - omf) + P omf + (R - R_inf) ci,  R_inf = x G/σ, P_inf = (R_inf + η)/φ
         # (every coefficient below is >= 0: (1-ef)/φ >= cross and (h-omf)/φ >= ci)
         eb, eb_h, ebs = math.exp(-beta * step), math.exp(-beta * step / 2), math.exp(-beta_slow * step)
-        values = {
+        rows.append({
             "r_es": es, "r_x": gos * (1 - es), "p_ef": ef, "p_r": cross, "p_x": gos * ((1 - ef) / phi - cross),
             "p_0": eta * (1 - ef) / phi, "i_p": omf, "i_r": ci, "i_x": gos * ((step - omf) / phi - ci),
             "i_0": eta * (step - omf) / phi, "s_max_h": s_max * step, "inv_kgc": inv_kgc, "inv_cd": inv_cd,
             "ca_e_h": eb_h, "ca_u_h": qkb * (1 - eb_h), "ca_e": eb, "ca_u": qkb * (1 - eb) / 2, "cs_e": ebs,
             "cs_1me": 1 - ebs, "k": k,
-        }
-        rows.append([values[name] for name in _CONSTANTS])
+        })
+    return rows
+
+
+def _constants(rhs: BiophysicalRHS, like: torch.Tensor, h) -> torch.Tensor:
+    """The step constants as a float64 tensor ``(20,)`` (:data:`_CONSTANTS` order) for a step ``h``, or
+    ``(M, 20)`` for a sequence of steps (differentiable in learned parameters except the decay rates; plain
+    floats when nothing is learned, so a table of substep constants costs microseconds)."""
+    learned = any(p.requires_grad for p in rhs.parameters())
+    steps = [h] if isinstance(h, (int, float)) else list(h)
+    rows = [[row[name] for name in _CONSTANTS]
+            for row in _step_constants(rhs, steps, learned=learned, device=like.device)]
     if learned:
         table = torch.stack([torch.stack([torch.as_tensor(v, dtype=torch.float64, device=like.device)
                                           for v in row]) for row in rows])
@@ -196,9 +206,10 @@ def exponential_integrate(rhs: BiophysicalRHS, state0: torch.Tensor, rate: torch
     if (native is not None and in_place and substeps == 1 and u.dtype == rate_t.dtype
             and native.supports(rate_t)):
         m = 1 if max_pde_change is None else max(1, int(max_substeps))
-        table = _constants(rhs, state0, [dt_s / j for j in range(1, m + 1)]).contiguous()
+        # by name: one dict per substep count 1 .. m (no gradient here, so plain floats)
+        constants = _step_constants(rhs, [dt_s / j for j in range(1, m + 1)], learned=False)
         state = torch.stack([r, pde, ca, cs, g, u])
-        invalid = native.integrate(state, rate_t, out, table, max_pde_change)
+        invalid = native.integrate(state, rate_t, out, constants, max_pde_change)
         if check_rates and (invalid or (T and not _checks._all_finite_within(rate_t[-1], 0.0))):
             _checks.check_finite_within(rate, "rate", 0.0)     # raises, naming the offending values
         return out.reshape((T,) + tuple(lead)).movedim(0, time_dim)

@@ -33,13 +33,14 @@ import torch
 from torch import nn
 
 from .. import _checks
+from .._cache import DerivedCache
 from ..constants import MAX_LUMINOUS_EFFICACY_LM_W, METRES_PER_INCH
 from ..datasets import cie, displays as _displays
 from ..datasets.surfaces import natural_reflectance_basis
-from ..spectral import (energy_to_quanta, luminance_cd_m2, resample_spectra, srgb_decode,
-                        wavelength_weights_nm, wavelengths_nm as _grid)
+from ..colorimetry import luminance_cd_m2
+from ..spectral import energy_to_quanta, resample_spectra, srgb_decode, wavelength_weights_nm, wavelengths_nm as _grid
 
-__all__ = ["Display", "DisplayToSpectral", "display_to_spectral", "gamma_lookup",
+__all__ = ["Display", "DisplayToSpectral", "DisplayToSpectralDefaults", "display_to_spectral", "gamma_lookup",
            "natural_display_negativity"]
 
 NATURAL = "natural"
@@ -271,32 +272,62 @@ def display_to_spectral(rgb: torch.Tensor, spd_quanta: torch.Tensor, gamma: torc
     return radiance
 
 
+@dataclass(frozen=True)
+class DisplayToSpectralDefaults:
+    """Every default of :class:`DisplayToSpectral`, in one place."""
+
+    mean_luminance_cd_m2: float | None = None
+    dac_quantization: bool = False
+    clip_negative: bool = False
+
+
+DEFAULTS = DisplayToSpectralDefaults()
+
+
 class DisplayToSpectral(nn.Module):
-    """RGB digital values on a calibrated display -> spectral radiance (ISETBio ``sceneFromFile``).
+    r"""RGB digital values on a calibrated display -> spectral radiance (ISETBio ``sceneFromFile``).
 
     Args:
         display: a :class:`Display` or a name from :meth:`Display.available`. ``"natural"`` is built
             on ``wavelengths_nm`` so its XYZ is exact on the grid used.
+        params: a :class:`DisplayToSpectralDefaults` holding the defaults of the options below.
         wavelengths_nm: ``(L,)`` output grid, nm, inside the display's calibration range.
         mean_luminance_cd_m2: if given, each image is scaled to this mean luminance
-            (ISETBio ``sceneAdjustLuminance``).
+            (ISETBio ``sceneAdjustLuminance``; :meth:`luminance_scale`).
         dac_quantization: round digital values to the gamma table's levels as ISETBio does
             (straight-through gradient).
         clip_negative: clamp negative radiance to 0 (only the natural display and ISETBio's
-            ``reflectance-display`` have negative primary values; clipping breaks their exact XYZ).
+            ``reflectance-display`` have negative primary values; clipping breaks their exact XYZ and makes the
+            layer non-linear: :attr:`is_linear`).
+
+    The layer is, per image, :math:`q = s\,(\sum_k r_k\,\mathrm{spd}_k + \mathrm{ambient})` with
+    :math:`r_k` = :meth:`linear_intensities`, the primaries ``spd_quanta`` ``(P, L)`` and ``ambient_quanta``
+    ``(L,)`` in photons/(s·sr·m²·nm) (buffers), and :math:`s` = :meth:`luminance_scale` (1 without
+    ``mean_luminance_cd_m2``); then clipped at 0 with ``clip_negative``.
 
     Shape:
         ``(B, P, H, W)`` in [0, 1] -> ``(B, L, H, W)`` photons/(s·sr·m²·nm).
 
     Example:
-        >>> layer = DisplayToSpectral("LCD-Apple", wavelengths_nm=wavelengths_nm(400, 700, 10))
+        >>> import torch, retinatorch as rt
+        >>> layer = rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=rt.wavelengths_nm(400, 700, 10))
         >>> layer(torch.full((1, 3, 8, 8), 0.5)).shape
         torch.Size([1, 31, 8, 8])
     """
 
-    def __init__(self, display, *, wavelengths_nm, mean_luminance_cd_m2: float | None = None,
-                 dac_quantization: bool = False, clip_negative: bool = False):
+    def __init__(self, display, params: DisplayToSpectralDefaults | None = None, *, wavelengths_nm,
+                 mean_luminance_cd_m2: float | None = None, dac_quantization: bool | None = None,
+                 clip_negative: bool | None = None):
         super().__init__()
+        if params is None:
+            params = DEFAULTS
+        if not isinstance(params, DisplayToSpectralDefaults):
+            raise TypeError(f"params must be a DisplayToSpectralDefaults or None, got {type(params).__name__}")
+        if mean_luminance_cd_m2 is None:
+            mean_luminance_cd_m2 = params.mean_luminance_cd_m2
+        dac_quantization = params.dac_quantization if dac_quantization is None else dac_quantization
+        clip_negative = params.clip_negative if clip_negative is None else clip_negative
+        self.params = params
         wl = _checks.as_tensor(wavelengths_nm, "wavelengths_nm", dtype=torch.float64)
         if isinstance(display, str):
             display = (Display.natural(wavelengths_nm=wl) if display == NATURAL else Display.load(display))
@@ -312,12 +343,30 @@ class DisplayToSpectral(nn.Module):
         self.mean_luminance_cd_m2 = mean_luminance_cd_m2
         self.dac_quantization = bool(dac_quantization)
         self.clip_negative = bool(clip_negative)
+        #: decode with the sRGB transfer function instead of the gamma table (the natural display)
+        self.srgb_transfer = bool(display.srgb_transfer)
         spd = resample_spectra(display.spd_w_sr_m2_nm, display.wavelengths_nm, wl, dim=1)
         amb = resample_spectra(display.ambient_w_sr_m2_nm, display.wavelengths_nm, wl, dim=0)
-        self.register_buffer("wavelengths_nm", wl)
+        self.register_buffer("wavelengths_nm", wl.clone())
         self.register_buffer("spd_quanta", energy_to_quanta(spd, wl, dim=1))
         self.register_buffer("ambient_quanta", energy_to_quanta(amb, wl, dim=0))
         self.register_buffer("gamma", display.gamma.clone())
+        self._derived = DerivedCache()
+
+    # the decoding (sRGB or table) is part of the layer's state: a state_dict carries it, so loading one saved
+    # from the natural display into a table display (or back) decodes as the saved layer did
+    def get_extra_state(self):
+        return {"srgb_transfer": self.srgb_transfer, "display": self.display.name}
+
+    def set_extra_state(self, state):
+        if not isinstance(state, dict) or "srgb_transfer" not in state:
+            raise ValueError(f"extra state of a DisplayToSpectral must be a dict with 'srgb_transfer', got {state!r}")
+        self.srgb_transfer = bool(state["srgb_transfer"])
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # retinatorch 0.1 saved no extra state: such files keep this layer's decoding
+        state_dict.setdefault(prefix + "_extra_state", self.get_extra_state())
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
     def n_primaries(self) -> int:
@@ -327,19 +376,63 @@ class DisplayToSpectral(nn.Module):
     def pixel_size_deg(self) -> float:
         return self.display.pixel_size_deg
 
+    @property
+    def is_linear(self) -> bool:
+        """Whether radiance is linear in :meth:`linear_intensities` (per image, up to :meth:`luminance_scale`):
+        False only with ``clip_negative`` on primaries or ambient that go negative somewhere."""
+        if not self.clip_negative:
+            return True
+        return self._derived.get("nonnegative", (self.spd_quanta, self.ambient_quanta), lambda: bool(
+            (self.spd_quanta >= 0).all() and (self.ambient_quanta >= 0).all()))
+
     def linear_intensities(self, rgb: torch.Tensor) -> torch.Tensor:
         """The gamma stage alone: ``(B, P, H, W)`` digital -> linear primary intensities."""
         check_digital_image(rgb, self.n_primaries)
-        if self.display.srgb_transfer and not self.dac_quantization:
+        if self.srgb_transfer and not self.dac_quantization:
             return srgb_decode(rgb)
         return gamma_lookup(rgb, self.gamma, dac_quantization=self.dac_quantization)
 
+    def primary_luminances_cd_m2(self) -> tuple:
+        """``(Y_k (P,), Y_ambient ())``: luminance of each primary at full drive and of the ambient, cd/m²
+        (float64, on the buffers' device; kept until a buffer changes)."""
+        def build():
+            wl = self.wavelengths_nm
+            return (luminance_cd_m2(self.spd_quanta, wl, dim=-1), luminance_cd_m2(self.ambient_quanta, wl, dim=0))
+        return self._derived.get("luminance", (self.spd_quanta, self.ambient_quanta, self.wavelengths_nm), build)
+
+    def luminance_scale(self, linear: torch.Tensor) -> torch.Tensor | None:
+        r"""Per-image factor of the mean-luminance scaling, from linear intensities ``(B, P, H, W)``.
+
+        .. math:: s_b = Y_\text{target} \Big/ \Big(\sum_k \overline{r_{b,k}}\, Y_k + Y_\text{ambient}\Big)
+
+        (the mean luminance of image ``b`` before scaling, by linearity; :meth:`primary_luminances_cd_m2`).
+
+        Returns:
+            ``(B,)`` in ``linear``'s dtype, or None without ``mean_luminance_cd_m2``.
+
+        Raises:
+            ValueError: an image has zero mean luminance (black, no ambient).
+        """
+        if self.mean_luminance_cd_m2 is None:
+            return None
+        prim_y, amb_y = self.primary_luminances_cd_m2()
+        prim_y = prim_y.to(device=linear.device, dtype=linear.dtype)
+        mean_y = (linear.mean(dim=(-2, -1)) * prim_y).sum(-1) + amb_y.to(device=linear.device, dtype=linear.dtype)
+        if _checks.input_checks_enabled() and bool((mean_y <= 0).any()):
+            bad = torch.nonzero(mean_y <= 0).flatten().tolist()
+            raise ValueError(f"rgb images {bad} have zero mean luminance (black, no ambient): they cannot be "
+                             f"scaled to mean_luminance_cd_m2={self.mean_luminance_cd_m2}")
+        return self.mean_luminance_cd_m2 / mean_y
+
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
-        out = display_to_spectral(rgb, self.spd_quanta, self.gamma, self.ambient_quanta,
-                                  srgb_transfer=self.display.srgb_transfer,
-                                  dac_quantization=self.dac_quantization,
-                                  mean_luminance_cd_m2=self.mean_luminance_cd_m2,
-                                  wavelengths_nm=self.wavelengths_nm)
+        lin = self.linear_intensities(rgb)
+        spd = self.spd_quanta.to(dtype=lin.dtype, device=lin.device)
+        amb = self.ambient_quanta.to(dtype=lin.dtype, device=lin.device)
+        b, p, h, w = lin.shape
+        out = (spd.T @ lin.reshape(b, p, h * w)).reshape(b, -1, h, w) + amb[None, :, None, None]
+        scale = self.luminance_scale(lin)
+        if scale is not None:
+            out = out * scale.reshape(-1, 1, 1, 1)
         return out.clamp(min=0) if self.clip_negative else out
 
     def extra_repr(self) -> str:

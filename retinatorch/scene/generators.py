@@ -21,7 +21,8 @@ import torch
 
 from .. import _checks
 from ..datasets.cie import d65
-from ..spectral import energy_to_quanta, luminance_cd_m2
+from ..colorimetry import luminance_cd_m2
+from ..spectral import energy_to_quanta
 
 __all__ = ["coordinates_deg", "uniform", "harmonic", "gabor", "slanted_edge", "checkerboard", "dead_leaves",
            "to_rgb", "to_radiance"]

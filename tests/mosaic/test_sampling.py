@@ -170,3 +170,76 @@ class TestBad:
             sampler(mosaic, noise="shot")
         with pytest.raises(TypeError, match="ConeMosaic"):
             rt.ConeMosaicSampling("mosaic", wavelengths_nm=WL, pixel_size_deg=PIX)
+
+
+class TestDerivedState:
+    """Quantal-efficiency factors, aperture points and CSR matrices follow the sampler's buffers (issue #13)."""
+
+    @staticmethod
+    def _shifted(mosaic, dx_deg):
+        import dataclasses
+
+        return dataclasses.replace(mosaic, positions_deg=mosaic.positions_deg + torch.tensor([dx_deg, 0.0],
+                                                                                              dtype=torch.float64))
+
+    def test_load_state_dict_from_a_differently_placed_twin(self, mosaic):
+        a = sampler(mosaic)
+        b = sampler(self._shifted(mosaic, 0.03), image_center_deg=mosaic.center_deg)
+        x = torch.rand(1, WL.numel(), 40, 50, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        before = a(x)
+        a.load_state_dict(b.state_dict())
+        torch.testing.assert_close(a(x), b(x), rtol=1e-12, atol=0)
+        assert float((a(x) - before).abs().max()) > 1e-3 * float(before.abs().max())
+
+    def test_in_place_edits_take_effect(self, mosaic):
+        a = sampler(mosaic)
+        b = sampler(self._shifted(mosaic, 0.03), image_center_deg=mosaic.center_deg)
+        x = torch.rand(1, WL.numel(), 40, 50, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+        a(x)
+        with torch.no_grad():
+            a.positions_deg[:, 0] += 0.03
+        torch.testing.assert_close(a(x), b(x), rtol=1e-12, atol=0)
+        with torch.no_grad():
+            a.aperture_diameter_um.mul_(1.2)                        # larger apertures: areas and points follow
+        ref = rt.ConeMosaicSampling(self._scaled(self._shifted(mosaic, 0.03), 1.2), wavelengths_nm=WL,
+                                    pixel_size_deg=PIX, image_center_deg=mosaic.center_deg)
+        torch.testing.assert_close(a(x), ref(x), rtol=1e-12, atol=0)
+
+    @staticmethod
+    def _scaled(mosaic, f):
+        import dataclasses
+
+        return dataclasses.replace(mosaic, aperture_diameter_um=mosaic.aperture_diameter_um * f)
+
+    def test_legacy_state_dict_loads(self, mosaic):
+        # retinatorch 0.1 saved the derived tables too; such files still load
+        a = sampler(mosaic)
+        sd = a.state_dict()
+        sd.update({"delta_nm": a.delta_nm, "aperture_area_m2": a.aperture_area_m2, "qe_coefficients":
+                   a.qe_coefficients, "qe_basis": a.qe_basis})
+        a.load_state_dict(sd)
+
+    def test_deepcopy_and_pickle(self, mosaic):
+        import copy
+        import pickle
+
+        a = sampler(mosaic)
+        x = torch.rand(1, WL.numel(), 40, 50, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+        ref = a(x)
+        for other in (copy.deepcopy(a), pickle.loads(pickle.dumps(a))):
+            torch.testing.assert_close(other(x), ref, rtol=1e-12, atol=0)
+
+    def test_device(self, mosaic, device):
+        a = sampler(mosaic)
+        x = torch.rand(2, WL.numel(), 40, 50, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+        ref = a(x)
+        moved = sampler(mosaic).to(device)
+        torch.testing.assert_close(moved(x.to(device)).cpu(), ref, rtol=1e-10, atol=0)
+        eye = torch.zeros(2, 2, dtype=torch.float64, device=device)
+        torch.testing.assert_close(moved(x.to(device), eye_positions_deg=eye).cpu(), ref, rtol=1e-10, atol=0)
+
+    def test_defaults_dataclass(self, mosaic):
+        params = rt.mosaic.ConeMosaicSamplingDefaults(integration_time_s=0.01, noise="poisson")
+        s = rt.ConeMosaicSampling(mosaic, params, wavelengths_nm=WL, pixel_size_deg=PIX)
+        assert s.integration_time_s == 0.01 and s.noise == "poisson"
+        assert rt.ConeMosaicSampling(mosaic, params, wavelengths_nm=WL, pixel_size_deg=PIX, noise="none").noise == "none"

@@ -317,3 +317,119 @@ class TestSubjects:
             dl = 2 / math.pi * (math.acos(s) - s * math.sqrt(1 - s * s))
             watson = (1 + (f / u1) ** 2) ** -0.62 * dl
             assert watson * 0.95 < ours <= dl * 1.001 and ours < 2.2 * watson, (f, ours, watson, dl)
+
+
+class TestDerivedState:
+    """The PSF, OTF, sampling plan and lens transmittance follow the buffers they derive from (issue #13)."""
+
+    KW = dict(wavelengths_nm=WL, pixel_size_deg=PIX, image_size=(24, 24))
+
+    def _twins(self):
+        a = rt.WavefrontOptics(**self.KW)
+        z = zdata.thibos_mean(3.0).clone()
+        z[7] = 0.1                                                     # coma: a different, asymmetric PSF
+        b = rt.WavefrontOptics(zernike_um=z, defocus_diopters=0.5, lens_density=0.5, **self.KW)
+        return a, b
+
+    def test_load_state_dict_from_a_differently_built_twin(self):
+        # before the fix a kept its construction-time PSF/OTF: the loaded module returned its old output
+        a, b = self._twins()
+        x = torch.rand(2, WL.numel(), 24, 24, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+        before = a(x)
+        a.load_state_dict(b.state_dict())
+        assert a.psf_size_px == b.psf_size_px                          # the plan follows the larger blur
+        torch.testing.assert_close(a(x), b(x), rtol=1e-12, atol=0)
+        torch.testing.assert_close(a.psf(), b.psf(), rtol=0, atol=1e-15)
+        assert float((a(x) - before).abs().max()) > 1e-3 * float(before.abs().max())
+
+    def test_in_place_edits_take_effect(self):
+        a, b = self._twins()
+        x = torch.rand(1, WL.numel(), 24, 24, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+        a(x)                                                           # fills the caches
+        with torch.no_grad():
+            a.zernike_um.copy_(b.zernike_um)
+            a.defocus_diopters.fill_(0.5)
+            a.lens_density.fill_(0.5)
+        torch.testing.assert_close(a(x), b(x), rtol=1e-12, atol=0)
+
+    def test_replaced_buffer_takes_effect(self):
+        a, b = self._twins()
+        x = torch.rand(1, WL.numel(), 24, 24, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+        a(x)
+        a.zernike_um = b.zernike_um.clone()
+        a.defocus_diopters = b.defocus_diopters.clone()
+        a.lens_density = b.lens_density.clone()
+        torch.testing.assert_close(a(x), b(x), rtol=1e-12, atol=0)
+
+    def test_legacy_state_dict_with_lens_table_loads(self):
+        # retinatorch 0.1 saved the lens table (now derived from wavelengths_nm); such files still load
+        a, b = self._twins()
+        sd = b.state_dict()
+        sd["lens_unit_density"] = torch.zeros(WL.numel(), dtype=torch.float64)
+        a.load_state_dict(sd)
+        torch.testing.assert_close(a.lens_transmittance(), b.lens_transmittance(), rtol=1e-15, atol=0)
+
+    def test_deepcopy_and_pickle(self, tmp_path):
+        import copy
+        import pickle
+
+        _, b = self._twins()
+        x = torch.rand(1, WL.numel(), 24, 24, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+        ref = b(x)
+        c = copy.deepcopy(b)
+        torch.testing.assert_close(c(x), ref, rtol=1e-12, atol=0)
+        with torch.no_grad():
+            c.defocus_diopters.fill_(1.0)                              # the copy's caches are its own
+        assert float((c(x) - ref).abs().max()) > 1e-3 * float(ref.abs().max())
+        torch.testing.assert_close(b(x), ref, rtol=0, atol=0)
+        d = pickle.loads(pickle.dumps(b))
+        torch.testing.assert_close(d(x), ref, rtol=1e-12, atol=0)
+        torch.save(b, tmp_path / "optics.pt")
+        e = torch.load(tmp_path / "optics.pt", weights_only=False)
+        torch.testing.assert_close(e(x), ref, rtol=1e-12, atol=0)
+
+    def test_learnable_psf_follows_an_optimizer_step(self):
+        o = rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=PIX, learnable=("defocus_diopters",))
+        with torch.no_grad():
+            before = o.psf()                                           # cached under no_grad
+            o.defocus_diopters.add_(0.5)
+            after = o.psf()
+        ref = rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=PIX, defocus_diopters=0.5,
+                                 psf_size_px=o.psf_size_px).psf()
+        torch.testing.assert_close(after, ref, rtol=0, atol=1e-14)
+        assert float((after - before).abs().max()) > 1e-4
+
+    def test_device(self, device):
+        # buffers, plan and caches follow .to(device); the output equals the CPU result
+        cpu = rt.WavefrontOptics(**self.KW)
+        x = torch.rand(1, WL.numel(), 24, 24, dtype=torch.float64, generator=torch.Generator().manual_seed(7))
+        moved = rt.WavefrontOptics(**self.KW).to(device)
+        out = moved(x.to(device))
+        assert out.device.type == device.type
+        torch.testing.assert_close(out.cpu(), cpu(x), rtol=1e-10, atol=0)
+        z = rt.sample_thibos_zernike(2, 3.0, generator=torch.Generator().manual_seed(1))
+        assert moved.psf_for(z).device.type == device.type
+
+
+class TestPublicComposition:
+    def test_apply_psf_equals_forward(self, human):
+        x = torch.rand(2, WL.numel(), 20, 20, dtype=torch.float64, generator=torch.Generator().manual_seed(8))
+        torch.testing.assert_close(human.apply_psf(x, human.psf()), human(x), rtol=1e-12, atol=0)
+        z = human.zernike_um[None].expand(2, -1)
+        torch.testing.assert_close(human.apply_psf(x, human.psf_for(z), pupil_diameter_mm=torch.tensor([3.0, 3.0])),
+                                   human(x), rtol=1e-12, atol=0)
+
+    def test_kernel_spectrum_is_the_otf(self, human):
+        torch.testing.assert_close(human.kernel_spectrum(human.psf(), (20, 30)), human.otf((20, 30)),
+                                   rtol=0, atol=1e-15)
+        assert human.fft_shape((20, 30)) == (rt.optics.padded_fft_size(20, human.psf_size_px),
+                                             rt.optics.padded_fft_size(30, human.psf_size_px))
+
+    def test_defaults_dataclass(self):
+        # the layer takes its defaults dataclass; keyword arguments override it
+        params = rt.optics.WavefrontOpticsDefaults(pupil_diameter_mm=2.0, lens_density=0.0)
+        o = rt.WavefrontOptics(params, wavelengths_nm=WL, pixel_size_deg=PIX)
+        assert o.pupil_diameter_mm == 2.0 and float(o.lens_density) == 0.0
+        assert rt.WavefrontOptics(params, wavelengths_nm=WL, pixel_size_deg=PIX, lens_density=1.0).lens_density == 1
+        with pytest.raises(TypeError, match="params must be a WavefrontOpticsDefaults"):
+            rt.WavefrontOptics({"pupil_diameter_mm": 2.0}, wavelengths_nm=WL, pixel_size_deg=PIX)

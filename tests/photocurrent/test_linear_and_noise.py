@@ -1,6 +1,5 @@
 import math
 
-import numpy as np
 import pytest
 import torch
 
@@ -13,7 +12,7 @@ class TestLinear:
         # a 1% step on 1e4 R*/s: the linear model matches the ODE to 1% of the response (second order in
         # contrast); error grows with contrast
         bg, T = 1e4, 500
-        ode = rt.PhotocurrentODE()
+        ode = rt.PhotocurrentODE(backend="eager")
         lin = rt.PhotocurrentLinear("foveal", bg)
         errs = []
         for c in (0.01, 0.1, 0.5):

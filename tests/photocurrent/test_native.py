@@ -1,17 +1,25 @@
-"""The C++ kernel of the exponential scheme (PhotocurrentODE(compile=True) for CPU inference).
+"""The C++ kernel of the exponential scheme (PhotocurrentODE(backend="native"), and "auto" for CPU inference).
 
 References: the torch implementation of the same scheme (eager), which the other tests hold to LSODA, and
 LSODA itself (tests/photocurrent/reference.py) where the kernel decides substeps per cone.
 """
+import ctypes
+import os
+import stat
+import subprocess
+import tempfile
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
 import retinatorch as rt
-from retinatorch.photocurrent import FOVEAL
-from retinatorch.photocurrent.native import ExponentialKernel, load_exponential_kernel
-from retinatorch.photocurrent.solvers import _chunk, _constants, _step, exponential_integrate
+from retinatorch.photocurrent import FOVEAL, native
+from retinatorch.photocurrent.native import ExponentialKernel, StepConstants, load_exponential_kernel
+from retinatorch.photocurrent.solvers import _CONSTANTS, _chunk, _step, _step_constants, exponential_integrate
 
+from .conftest import NO_COMPILER, has_compiler
 from .reference import reference_current
 
 DARK = -0.02 * 20.5 ** 3 / 2
@@ -21,9 +29,18 @@ pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")    # a failed b
 
 @pytest.fixture(scope="module")
 def native_ode():
-    ode = rt.PhotocurrentODE(params="foveal", compile=True)
-    assert isinstance(ode._native, ExponentialKernel), "the kernel must build where the tests run (g++ is there)"
+    if not has_compiler():
+        pytest.skip(NO_COMPILER)
+    ode = rt.PhotocurrentODE(params="foveal", backend="native")
+    with torch.no_grad():
+        ode(torch.ones(1, 2, 1), dt_s=1e-3)                  # built lazily, on the first call it serves
+    assert ode.backend_in_use == "native" and isinstance(ode._native, ExponentialKernel), \
+        "the kernel must build where a compiler is found"
     return ode
+
+
+def _eager(**kw):
+    return rt.PhotocurrentODE(params="foveal", backend="eager", **kw)
 
 
 def _dim_varying(dtype, T=200, n=300, seed=0):
@@ -43,7 +60,7 @@ class TestAgainstTorchPath:
         rate = _dim_varying(dtype)
         with torch.no_grad():
             ours = native_ode(rate, dt_s=1e-3)
-        eager = rt.PhotocurrentODE(params="foveal")(rate, dt_s=1e-3)
+        eager = _eager()(rate, dt_s=1e-3)
         assert ours.dtype == dtype
         torch.testing.assert_close(ours, eager, rtol=0, atol=atol)
 
@@ -56,7 +73,7 @@ class TestAgainstTorchPath:
         rate[:, 80:] = level / 50
         with torch.no_grad():
             ours = native_ode(rate, dt_s=1e-3, initial="dark")
-        eager = rt.PhotocurrentODE(params="foveal")(rate, dt_s=1e-3, initial="dark")
+        eager = _eager()(rate, dt_s=1e-3, initial="dark")
         torch.testing.assert_close(ours, eager, rtol=0, atol=1e-9)
 
     def test_without_the_substep_check(self):
@@ -64,10 +81,10 @@ class TestAgainstTorchPath:
         # test_plain_steps: the kernel's arithmetic alone)
         rate = torch.zeros(1, 80, 30, dtype=torch.float64)
         rate[:, 20:] = torch.logspace(2, 8, 30, dtype=torch.float64)
-        fixed = rt.PhotocurrentODE(params="foveal", compile=True, max_pde_change=None)
+        fixed = rt.PhotocurrentODE(params="foveal", backend="native", max_pde_change=None)
         with torch.no_grad():
             ours = fixed(rate, dt_s=1e-3, initial="dark")
-        eager = rt.PhotocurrentODE(params="foveal", max_pde_change=None)(rate, dt_s=1e-3, initial="dark")
+        eager = _eager(max_pde_change=None)(rate, dt_s=1e-3, initial="dark")
         torch.testing.assert_close(ours, eager, rtol=0, atol=1e-9)
 
     @pytest.mark.parametrize("dt", [2e-6, 1e-5, 1e-3])
@@ -80,7 +97,7 @@ class TestAgainstTorchPath:
         rate[:, 25:] *= 1.05
         state = native_ode.steady_state(rate[:, 0])[0].clone()
         state[0, 300:, 1] = 1e-3                         # the last 100 cones (all in the second block)
-        eager = rt.PhotocurrentODE(params="foveal")
+        eager = _eager()
         for initial in ("steady", state):
             with torch.no_grad():
                 ours = native_ode(rate, dt_s=dt, initial=initial)
@@ -95,7 +112,7 @@ class TestAgainstTorchPath:
         monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "DEFAULT")
         kernel = load_exponential_kernel(3, 4)
         assert isinstance(kernel, ExponentialKernel) and str(kernel.path).startswith(str(tmp_path))
-        ode = rt.PhotocurrentODE(params="foveal")
+        ode = _eager()
         for dtype, atol in ((torch.float64, 1e-9), (torch.float32, 5e-3)):
             rate = _dim_varying(dtype)
             onsets = rate.clone()
@@ -106,10 +123,10 @@ class TestAgainstTorchPath:
                                                  native=kernel)
                     torch.testing.assert_close(ours, ref, rtol=0, atol=atol)
 
-    def test_compiled_chunk_path_agrees(self):
+    def test_compiled_chunk_path_agrees(self, native_ode):
         # the torch.compile path (no kernel) and the kernel, on mixed cones with onsets: both within the
         # scheme's accuracy of each other (they redo onset steps differently: 0.5% of the dark current)
-        ode = rt.PhotocurrentODE(params="foveal")
+        ode = _eager()
         rate = torch.zeros(1, 48, 64, dtype=torch.float64)
         rate[:, 12:, ::2] = 1e6
         rate[:, 20:, 1::2] = 1e3
@@ -123,14 +140,20 @@ class TestAgainstTorchPath:
         assert float((a - b).abs().max()) < 0.005 * abs(DARK)
 
     def test_gradients_take_the_torch_path(self, native_ode):
+        # explicit native refuses a call that needs gradients (the kernel has no autograd); "auto" runs it
+        # eagerly, with eager's gradients
         rate = torch.full((1, 30, 4), 1e3, dtype=torch.float64)
         rate[:, 10:] = 1e5
+        with pytest.raises(ValueError, match="this call needs gradients: use backend='compile' or 'eager'"):
+            native_ode(rate.clone().requires_grad_(True), dt_s=1e-3)
+        auto = rt.PhotocurrentODE(params="foveal")
         x = rate.clone().requires_grad_(True)
-        out = native_ode(x, dt_s=1e-3)
+        out = auto(x, dt_s=1e-3)
         out.sum().backward()
+        assert auto.backend_in_use == "eager"
         assert out.requires_grad and torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
         x2 = rate.clone().requires_grad_(True)
-        ref = rt.PhotocurrentODE(params="foveal")(x2, dt_s=1e-3)
+        ref = _eager()(x2, dt_s=1e-3)
         ref.sum().backward()
         torch.testing.assert_close(x.grad, x2.grad, rtol=1e-8, atol=1e-12)
 
@@ -183,12 +206,12 @@ class TestNumerics:
         rhs = native_ode.rhs
         s0 = rhs.steady_state(rate_t[0])
         u0 = s0[..., 4] ** 3 / (1 + s0[..., 3])
-        table = torch.stack([_constants(rhs, s0, 1e-3 / m) for m in range(1, 17)]).contiguous()
+        constants = _step_constants(rhs, [1e-3 / m for m in range(1, 17)], learned=False)
         outs = []
         for threads in (1, 2, 3):
             state = torch.cat([s0.T, u0[None]]).contiguous()
             out = torch.zeros(T, n, dtype=torch.float64)
-            assert kernel.integrate(state, rate_t, out, table, 0.1, threads=threads) == 0
+            assert kernel.integrate(state, rate_t, out, constants, 0.1, threads=threads) == 0
             outs.append(out)
         assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
         assert torch.isfinite(outs[0][1:]).all()
@@ -243,7 +266,7 @@ class TestBadInput:
         rate[0, 5, 17], rate[0, 6, 2900] = 1e300, 1.7e308
         with torch.no_grad():
             ours = native_ode(rate, dt_s=1e-3)
-        eager = rt.PhotocurrentODE(params="foveal")(rate, dt_s=1e-3)
+        eager = _eager()(rate, dt_s=1e-3)
         assert torch.isfinite(ours).all()
         torch.testing.assert_close(ours, eager, rtol=0, atol=1e-9)
 
@@ -256,10 +279,63 @@ class TestBadInput:
             assert load_exponential_kernel(2.5, 4) is None
         assert load_exponential_kernel(2.5, 4, warn=False) is None
 
-    def test_read_only_cache_uses_a_temporary_folder(self, monkeypatch, tmp_path):
+    def test_read_only_cache_uses_a_temporary_folder(self, monkeypatch, tmp_path, fast_build):
         # a cache directory that cannot be written (here: a path under a regular file) is not an error
         blocker = tmp_path / "file"
         blocker.write_text("")
         monkeypatch.setenv("RETINATORCH_CACHE_DIR", str(blocker / "cache"))
         kernel = load_exponential_kernel(3, 4)
         assert isinstance(kernel, ExponentialKernel) and "retinatorch-" in str(kernel.path.parent)
+        # a fresh private folder of this process (tempfile.mkdtemp), not a predictable /tmp/retinatorch-UID
+        folder = kernel.path.parent
+        assert folder.name != f"retinatorch-{os.getuid()}" and folder.parent == Path(tempfile.gettempdir())
+        st = os.lstat(folder)
+        assert stat.S_IMODE(st.st_mode) == 0o700 and st.st_uid == os.getuid()
+
+
+class TestConstantsByName:
+    def test_layout_matches_the_c_side(self, native_ode):
+        # the ctypes struct and the C++ StepConstants: same size, same names in the same order, same offsets
+        # (the C side reports its own with sizeof/offsetof); the names are the solver's
+        kernel = native_ode._native
+        c_size, c_fields = kernel.constants_layout
+        assert c_size == ctypes.sizeof(StepConstants) == 8 * len(_CONSTANTS)
+        assert tuple(name for name, _ in c_fields) == _CONSTANTS == tuple(n for n, _ in StepConstants._fields_)
+        assert c_fields == tuple((name, getattr(StepConstants, name).offset) for name in _CONSTANTS)
+
+    def test_layout_mismatch_refused(self, native_ode, monkeypatch):
+        # a ctypes struct that disagrees with the library (here: two fields swapped) cannot load silently
+        names = list(_CONSTANTS)
+        names[0], names[1] = names[1], names[0]
+        swapped = type("Swapped", (ctypes.Structure,), {"_fields_": [(n, ctypes.c_double) for n in names]})
+        monkeypatch.setattr(native, "StepConstants", swapped)
+        with pytest.raises(RuntimeError, match="layout"):
+            ExponentialKernel(native_ode._native.path)
+
+    def test_filled_by_name(self):
+        # a mapping's order does not matter; a missing or unknown name is an error naming it
+        values = {name: float(i) for i, name in enumerate(_CONSTANTS)}
+        shuffled = dict(reversed(list(values.items())))
+        a, b = ExponentialKernel.pack_constants([values]), ExponentialKernel.pack_constants([shuffled])
+        assert bytes(a) == bytes(b) and a[0].k == float(_CONSTANTS.index("k"))
+        with pytest.raises(ValueError, match=r"missing \['r_es'\]"):
+            ExponentialKernel.pack_constants([{k: v for k, v in values.items() if k != "r_es"}])
+        with pytest.raises(ValueError, match=r"unknown \['speed'\]"):
+            ExponentialKernel.pack_constants([{**values, "speed": 1.0}])
+        with pytest.raises(ValueError, match="non-empty sequence"):
+            ExponentialKernel.pack_constants(values)
+
+
+class TestVersion:
+    def test_version_from_python(self, native_ode):
+        # one place: native.KERNEL_VERSION, passed as -DRETINATORCH_KERNEL_VERSION and returned by the library
+        assert native_ode._native._lib.retinatorch_kernel_version() == native.KERNEL_VERSION
+        assert f"-DRETINATORCH_KERNEL_VERSION={native.KERNEL_VERSION}" in native._flags(3, 4)
+        assert native.KERNEL_VERSION >= 5          # 5: constants passed by name
+
+    def test_source_needs_the_version_macro(self, native_ode):
+        source = native._SOURCE
+        assert "return RETINATORCH_KERNEL_VERSION;" in source.read_text()
+        proc = subprocess.run([native._compiler(), "-fsyntax-only", "-std=c++17", "-DHILL_H=3", "-DHILL_N=4",
+                               str(source)], capture_output=True, text=True)
+        assert proc.returncode != 0 and "RETINATORCH_KERNEL_VERSION" in proc.stderr

@@ -1,3 +1,10 @@
+"""PhotocurrentODE: steady states, accuracy against LSODA, numerics and bad input, on each backend of the
+exponential method (``backend`` fixture: eager, compile, native; ``torch_backend``: eager and compile, where a
+test needs gradients or substeps).
+
+References: scipy's LSODA at rtol 1e-10 (tests/photocurrent/reference.py); the eager path for the other backends.
+"""
+import functools
 import math
 
 import numpy as np
@@ -5,11 +12,18 @@ import pytest
 import torch
 
 import retinatorch as rt
-from retinatorch.photocurrent import FOVEAL, PERIPHERAL, BiophysicalRHS
+from retinatorch.photocurrent import FOVEAL, BiophysicalRHS
 
 from .reference import reference_current
 
 DARK = -FOVEAL.k * FOVEAL.g_dark ** FOVEAL.h / 2       # -86.15 pA
+
+
+@functools.cache
+def _reference(params: str, rate: tuple, dt_s: float) -> np.ndarray:
+    """LSODA's currents from the steady state of ``rate[0]``, computed once per stimulus (the tests run on
+    several backends)."""
+    return reference_current(rt.PhotocurrentODE(params).params, np.array(rate), dt_s)
 
 
 class TestSteadyState:
@@ -24,12 +38,13 @@ class TestSteadyState:
                                                        dtype=torch.float64), rtol=1e-12, atol=1e-12)
 
     @pytest.mark.parametrize("params", ["foveal", "peripheral"])
-    def test_fixed_point_stays_put(self, params):
+    def test_fixed_point_stays_put(self, params, backend):
         # 1 s at constant backgrounds from the steady state: the current does not move (float64 round-off)
-        ode = rt.PhotocurrentODE(params=params)
+        ode = rt.PhotocurrentODE(params=params, backend=backend)
         bgs = torch.tensor([0.0, 1e2, 1e4, 1e6, 1e7], dtype=torch.float64)
         rate = bgs.reshape(1, 1, -1).expand(1, 1000, -1)
         out = ode(rate, dt_s=1e-3)
+        assert ode.backend_in_use == backend
         drift = (out - out[:, :1]).abs().amax(1)[0]
         assert float(drift.max()) < 1e-9 * abs(DARK)
         derivs = ode.rhs.derivatives(ode.steady_state(bgs)[0], bgs)
@@ -73,34 +88,34 @@ class TestAgainstReference:
     @pytest.mark.parametrize("params,bg,step", [("foveal", 0.0, 1e4), ("foveal", 1e2, 1e6),
                                                 ("foveal", 1e4, 1e7), ("peripheral", 0.0, 1e7),
                                                 ("peripheral", 1e3, 1e5)])
-    def test_steps(self, params, bg, step):
+    def test_steps(self, params, bg, step, backend):
         # within 0.5% of the dark current of LSODA at rtol 1e-10 (the issue's accuracy goal), at dt = 1 ms
         T, dt = 160, 1e-3
         rate = np.full(T, bg)
         rate[40:] = step
-        ode = rt.PhotocurrentODE(params=params)
-        ref = reference_current(ode.params, rate, dt)
+        ode = rt.PhotocurrentODE(params=params, backend=backend)
+        ref = _reference(params, tuple(rate), dt)
         ours = ode(torch.tensor(rate).reshape(1, T, 1), dt_s=dt)[0, :, 0].numpy()
         assert np.abs(ours - ref).max() < 0.005 * abs(DARK)
 
-    def test_flash_and_return(self):
+    def test_flash_and_return(self, backend):
         # a 5 ms flash of 1e6 R*/s in darkness, and the recovery
         T, dt = 300, 1e-3
         rate = np.zeros(T)
         rate[20:25] = 1e6
-        ode = rt.PhotocurrentODE(params="foveal")
-        ref = reference_current(ode.params, rate, dt)
+        ode = rt.PhotocurrentODE(params="foveal", backend=backend)
+        ref = _reference("foveal", tuple(rate), dt)
         ours = ode(torch.tensor(rate).reshape(1, T, 1), dt_s=dt, initial="dark")[0, :, 0].numpy()
         assert np.abs(ours - ref).max() < 0.005 * abs(DARK)
 
-    def test_fixed_substeps_converge_second_order(self):
+    def test_fixed_substeps_converge_second_order(self, torch_backend):
         T, dt = 80, 1e-3
         rate = np.full(T, 1e4)
         rate[20:] = 1e7
-        ref = reference_current(FOVEAL, rate, dt)
+        ref = _reference("foveal", tuple(rate), dt)
         errs = []
         for sub in (1, 2, 4):
-            ode = rt.PhotocurrentODE(params="foveal", substeps=sub, max_pde_change=None)
+            ode = rt.PhotocurrentODE(params="foveal", substeps=sub, max_pde_change=None, backend=torch_backend)
             ours = ode(torch.tensor(rate).reshape(1, T, 1), dt_s=dt)[0, :, 0].numpy()
             errs.append(np.abs(ours - ref).max())
         assert errs[0] / errs[1] > 3 and errs[1] / errs[2] > 3          # ~4x per halving
@@ -127,15 +142,15 @@ class TestAgainstReference:
 
 
 class TestNumerics:
-    def test_batched_equals_per_sample(self):
-        ode = rt.PhotocurrentODE()
+    def test_batched_equals_per_sample(self, backend):
+        ode = rt.PhotocurrentODE(backend=backend)
         rate = torch.rand(3, 120, 4, dtype=torch.float64) * 1e5
         out = ode(rate, dt_s=1e-3)
         for i in range(3):
             torch.testing.assert_close(out[i:i + 1], ode(rate[i:i + 1], dt_s=1e-3), rtol=1e-12, atol=1e-12)
 
-    def test_float32_vs_float64(self):
-        ode = rt.PhotocurrentODE()
+    def test_float32_vs_float64(self, backend):
+        ode = rt.PhotocurrentODE(backend=backend)
         rate = torch.full((1, 300, 3), 1e3, dtype=torch.float64)
         rate[:, 100:, 0] = 1e6
         rate[:, 100:, 1] = 1e4
@@ -145,30 +160,30 @@ class TestNumerics:
         assert float((a - b.double()).abs().max()) < 1e-4 * abs(DARK)
 
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-    def test_extremes_finite_with_gradients(self, dtype):
+    def test_extremes_finite_with_gradients(self, dtype, torch_backend):
         rate = torch.zeros(1, 400, 5, dtype=dtype)
         rate[:, :, 1] = 1e8
         rate[:, 100:, 2] = 1e8                      # a step from darkness to 1e8
         rate[:, 100:105, 3] = 1e7                   # a bright flash
         rate[:, :, 4] = torch.linspace(0, 1e7, 400, dtype=dtype)
         rate.requires_grad_(True)
-        out = rt.PhotocurrentODE()(rate, dt_s=1e-3)
-        assert torch.isfinite(out).all() and float(out.max()) <= 0
+        out = rt.PhotocurrentODE(backend=torch_backend)(rate, dt_s=1e-3)
+        assert torch.isfinite(out).all() and float(out.detach().max()) <= 0
         out.sum().backward()
         assert torch.isfinite(rate.grad).all()
 
-    def test_long_run(self):
+    def test_long_run(self, backend):
         # 60 s at 20 ms steps (the scheme is stable at any step): the slow calcium loop (β_slow = 0.4 /s)
         # settles and the current reaches the new fixed point
         rate = torch.full((1, 3000, 2), 1e4, dtype=torch.float64)
         rate[:, 500:] = 1e5
-        out = rt.PhotocurrentODE(params="peripheral")(rate, dt_s=0.02)
+        out = rt.PhotocurrentODE(params="peripheral", backend=backend)(rate, dt_s=0.02)
         assert torch.isfinite(out).all()
         _, ss = rt.PhotocurrentODE(params="peripheral").steady_state(torch.tensor(1e5, dtype=torch.float64))
         assert abs(float(out[0, -1, 0]) - float(ss)) < 1e-6
 
-    def test_gradcheck(self):
-        ode = rt.PhotocurrentODE()
+    def test_gradcheck(self, torch_backend):
+        ode = rt.PhotocurrentODE(backend=torch_backend)
         rate = (torch.rand(1, 6, 2, dtype=torch.float64) * 1e3 + 10).requires_grad_(True)
         assert torch.autograd.gradcheck(lambda r: ode(r, dt_s=1e-3), (rate,))
 
@@ -200,30 +215,34 @@ class TestNumerics:
             grads.append(torch.stack([ode.rhs.gain.grad, ode.rhs.eta.grad]))
         torch.testing.assert_close(grads[0], grads[1], rtol=1e-6, atol=0)
 
-    def test_initial_state_argument(self):
-        ode = rt.PhotocurrentODE()
+    def test_initial_state_argument(self, backend):
+        ode = rt.PhotocurrentODE(backend=backend)
         rate = torch.full((2, 30, 3), 1e3, dtype=torch.float64)
         state, _ = ode.steady_state(rate[:, 0])
         torch.testing.assert_close(ode(rate, dt_s=1e-3, initial=state), ode(rate, dt_s=1e-3))
         dark = ode(rate, dt_s=1e-3, initial="dark")
         assert abs(float(dark[0, 0, 0]) - DARK) < 1e-9
 
-    def test_compiled_equals_eager(self):
+    def test_backend_equals_eager(self, any_backend):
+        # identical cones with an onset (the step redone with substeps: per cone in the kernel, for all cones
+        # on the torch paths, the same here), float32: round-off
+        backend = any_backend
         rate = torch.full((1, 40, 16), 1e3)
         rate[:, 10:] = 1e6
-        eager = rt.PhotocurrentODE()(rate, dt_s=1e-3)
-        compiled = rt.PhotocurrentODE(compile=True)(rate, dt_s=1e-3)
-        torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
+        eager = rt.PhotocurrentODE(backend="eager")(rate, dt_s=1e-3)
+        ode = rt.PhotocurrentODE(backend=backend)
+        torch.testing.assert_close(ode(rate, dt_s=1e-3), eager, rtol=1e-5, atol=1e-5)
+        assert ode.backend_in_use == backend
 
-    def test_compiled_equals_eager_batched_with_gradients(self):
+    def test_backend_equals_eager_batched_with_gradients(self, any_torch_backend):
         # B > 1 (rates reshaped to one (T, B·N) matrix) and autograd (currents not written in place):
         # same currents and same input gradients as eager mode, up to float64 round-off
         rate = torch.full((2, 20, 3), 1e3, dtype=torch.float64)
         rate[1, 5:] = 1e5
         results = []
-        for compiled in (False, True):
+        for backend in ("eager", any_torch_backend):
             x = rate.clone().requires_grad_(True)
-            out = rt.PhotocurrentODE(compile=compiled)(x, dt_s=1e-3)
+            out = rt.PhotocurrentODE(backend=backend)(x, dt_s=1e-3)
             out.sum().backward()
             results.append((out.detach(), x.grad))
         torch.testing.assert_close(results[1][0], results[0][0], rtol=1e-10, atol=1e-10)
@@ -235,9 +254,9 @@ class TestBadInput:
         (-torch.ones(1, 5, 2), ">= 0"), (torch.full((1, 5, 2), float("nan")), "finite"),
         (torch.full((1, 5, 2), float("inf")), "finite"), (torch.ones(5, 2), r"\(B, T, N\)"),
     ])
-    def test_rate(self, rate, match):
+    def test_rate(self, rate, match, backend):
         with pytest.raises(ValueError, match=match):
-            rt.PhotocurrentODE()(rate, dt_s=1e-3)
+            rt.PhotocurrentODE(backend=backend)(rate, dt_s=1e-3)
 
     def test_others(self):
         ode = rt.PhotocurrentODE()
@@ -255,3 +274,31 @@ class TestBadInput:
             rt.PhotocurrentODE(learnable=("speed",))
         with pytest.raises(ValueError, match="precomputes decay factors"):
             rt.PhotocurrentODE(learnable=("sigma",))(torch.ones(1, 5, 2), dt_s=1e-3)
+
+
+class TestDerivedState:
+    def test_load_state_dict_from_the_other_preset(self):
+        # the parameters live in the rhs buffers; `params` (and so the linear model and the dark current) follow a
+        # loaded state instead of keeping the construction-time preset
+        a = rt.PhotocurrentODE(params="foveal", backend="eager")
+        b = rt.PhotocurrentODE(params="peripheral", backend="eager")
+        rate = torch.full((1, 50, 2), 1e3, dtype=torch.float64)
+        rate[:, 20:] = 5e3
+        a.load_state_dict(b.state_dict())
+        assert a.params == b.params and a.dark_current_pa() == b.dark_current_pa()
+        torch.testing.assert_close(a(rate, dt_s=1e-3), b(rate, dt_s=1e-3), rtol=1e-13, atol=0)
+
+    def test_in_place_edit_and_copies(self):
+        import copy
+        import pickle
+
+        a = rt.PhotocurrentODE(params="foveal", backend="eager")
+        with torch.no_grad():
+            a.rhs.gain.fill_(20.0)
+        assert a.params.gain == 20.0
+        rate = torch.full((1, 30, 2), 1e3, dtype=torch.float64)
+        ref = rt.PhotocurrentODE(params=rt.photocurrent.PhotocurrentParams().replace(
+            sigma=10.0, eta=700.0, beta=5.0, gain=20.0), backend="eager")(rate, dt_s=1e-3)
+        torch.testing.assert_close(a(rate, dt_s=1e-3), ref, rtol=1e-13, atol=0)
+        for other in (copy.deepcopy(a), pickle.loads(pickle.dumps(a))):
+            torch.testing.assert_close(other(rate, dt_s=1e-3), ref, rtol=1e-13, atol=0)

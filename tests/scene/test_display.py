@@ -248,3 +248,64 @@ class TestGammaLookup:
         out = gamma_lookup(v, g)
         for k in range(3):
             torch.testing.assert_close(out[0, k].flatten(), g[:, k])
+
+
+class TestDerivedState:
+    def test_load_state_dict_from_another_display(self):
+        # CRT-Dell and LCD-Dell share table sizes: after the load a is CRT-Dell on every output
+        a = rt.DisplayToSpectral("LCD-Dell", wavelengths_nm=WL, mean_luminance_cd_m2=30.0)
+        b = rt.DisplayToSpectral("CRT-Dell", wavelengths_nm=WL, mean_luminance_cd_m2=30.0)
+        rgb = torch.rand(2, 3, 8, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        a(rgb)
+        a.load_state_dict(b.state_dict())
+        torch.testing.assert_close(a(rgb), b(rgb), rtol=1e-13, atol=0)
+
+    def test_srgb_decoding_travels_with_the_state(self):
+        # the natural display decodes with the sRGB curve: loading its state into a table display (same gamma
+        # length) makes that layer decode the same way
+        nat = rt.DisplayToSpectral("natural", wavelengths_nm=WL)
+        apple = rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=WL)
+        assert nat.gamma.shape == apple.gamma.shape
+        rgb = torch.rand(1, 3, 8, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+        apple.load_state_dict(nat.state_dict())
+        torch.testing.assert_close(apple(rgb), nat(rgb), rtol=1e-13, atol=0)
+
+    def test_legacy_state_dict_without_extra_state(self):
+        a = rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=WL)
+        sd = {k: v for k, v in a.state_dict().items() if k != "_extra_state"}
+        a.load_state_dict(sd)                                             # strict: still loads
+
+    def test_in_place_edit_and_mean_luminance(self):
+        a = rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=WL, mean_luminance_cd_m2=50.0)
+        rgb = torch.rand(1, 3, 8, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+        a(rgb)
+        with torch.no_grad():
+            a.spd_quanta[0].mul_(3.0)                                     # a brighter red primary
+        out = a(rgb)
+        # the mean-luminance scaling follows the edited primaries: still 50 cd/m² (CIE V(λ) via colour-science)
+        torch.testing.assert_close(rt.luminance_cd_m2(out, WL).mean(), torch.tensor(50.0, dtype=torch.float64),
+                                   rtol=1e-12, atol=0)
+
+    def test_luminance_scale_equals_functional_path(self):
+        a = rt.DisplayToSpectral("OLED-Sony", wavelengths_nm=WL, mean_luminance_cd_m2=80.0)
+        rgb = torch.rand(3, 3, 8, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+        ref = rt.scene.display_to_spectral(rgb, a.spd_quanta, a.gamma, a.ambient_quanta, mean_luminance_cd_m2=80.0,
+                                           wavelengths_nm=WL)
+        torch.testing.assert_close(a(rgb), ref, rtol=1e-12, atol=0)
+
+    def test_deepcopy_pickle_device(self, device):
+        import copy
+        import pickle
+
+        a = rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=WL, mean_luminance_cd_m2=50.0)
+        rgb = torch.rand(1, 3, 8, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+        ref = a(rgb)
+        for other in (copy.deepcopy(a), pickle.loads(pickle.dumps(a))):
+            torch.testing.assert_close(other(rgb), ref, rtol=1e-13, atol=0)
+        torch.testing.assert_close(a.to(device)(rgb.to(device)).cpu(), ref, rtol=1e-12, atol=0)
+
+    def test_defaults_dataclass(self):
+        params = rt.scene.DisplayToSpectralDefaults(mean_luminance_cd_m2=20.0)
+        assert rt.DisplayToSpectral("LCD-Apple", params, wavelengths_nm=WL).mean_luminance_cd_m2 == 20.0
+        with pytest.raises(TypeError, match="params must be a DisplayToSpectralDefaults"):
+            rt.DisplayToSpectral("LCD-Apple", 20.0, wavelengths_nm=WL)

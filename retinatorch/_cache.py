@@ -1,0 +1,68 @@
+"""Derived state that is never stale: values computed from tensors, rebuilt when a source changes.
+
+A layer keeps what it derives from its buffers and parameters (PSFs, OTFs, sampling matrices, effective
+kernels) in a :class:`DerivedCache`. Each entry remembers the source tensors it was built from (the objects
+themselves, so an ``id`` cannot be reused while the entry lives) and their ``_version`` counters, which
+every in-place operation bumps (``copy_`` in ``load_state_dict``, ``fill_``, an optimizer step). The entry
+is used only while every source is the same object at the same version and the extra key (dtype, device,
+image size, ...) is equal; otherwise it is rebuilt. ``Module.to()`` replaces the buffers, so entries are
+rebuilt on the new device or dtype.
+
+Nothing is cached where the value must carry a gradient (a source requires grad and grad mode is on), or
+under ``torch.compile`` (Dynamo does not guard on ``_version``, so a compiled graph could keep a value
+from before an in-place edit): the value is then computed each call. Copies (``copy.deepcopy``,
+``pickle``) start with an empty cache.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Hashable, Sequence
+
+import torch
+
+__all__ = ["DerivedCache"]
+
+
+class DerivedCache:
+    """A small cache of values derived from tensors (module docstring)."""
+
+    __slots__ = ("_entries",)
+
+    def __init__(self):
+        self._entries: dict = {}
+
+    def get(self, name: str, sources: Sequence[torch.Tensor | None], build: Callable[[], Any],
+            key: Hashable = ()) -> Any:
+        """The value ``build()`` for ``sources`` and ``key``, rebuilt when any source changed.
+
+        Args:
+            name: entry name.
+            sources: the tensors the value derives from (``None`` entries allowed).
+            build: computes the value from the current sources.
+            key: anything else the value depends on (hashable; dtype, device, sizes).
+        """
+        if torch.compiler.is_compiling():
+            return build()
+        if torch.is_grad_enabled() and any(s is not None and s.requires_grad for s in sources):
+            return build()
+        stamp = tuple((s, s._version) if s is not None else (None, None) for s in sources)
+        entry = self._entries.get(name)
+        if entry is not None and entry[1] == key and len(entry[0]) == len(stamp) and all(
+                a is b and va == vb for (a, va), (b, vb) in zip(entry[0], stamp)):
+            return entry[2]
+        value = build()
+        self._entries[name] = (stamp, key, value)
+        return value
+
+    def clear(self) -> None:
+        """Drop every entry (they are rebuilt on next use)."""
+        self._entries.clear()
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    # copies start empty: entries are rebuilt from the copy's own tensors (and pickles stay small)
+    def __reduce__(self):
+        return (DerivedCache, ())
+
+    def __deepcopy__(self, memo):
+        return DerivedCache()
