@@ -1,4 +1,5 @@
 """Shared timing helper for the benchmark scripts (best of a few runs after one warm-up)."""
+
 import time
 
 

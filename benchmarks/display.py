@@ -9,8 +9,6 @@ import retinatorch as rt
 from _timing import best_time
 
 
-
-
 def main():
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")

@@ -2,6 +2,7 @@
 
 Run: ``.venv/bin/python benchmarks/mosaic.py`` (about a minute). The machine is noisy: compare rows of one run.
 """
+
 import math
 import time
 
@@ -11,15 +12,19 @@ import retinatorch as rt
 from _timing import best_time
 
 
-
-
 def main():
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
     print("\n| mosaic | centre (deg) | cones | generation s |")
     print("|---|---|---|---|")
     mosaics = {}
-    for size, centre in ((1.0, (0.0, 0.0)), (2.0, (0.0, 0.0)), ((6.0, 1.0), (3.0, 0.0)), (5.0, (0.0, 0.0)),
-                         (10.0, (0.0, 0.0)), (10.0, (20.0, 0.0))):
+    for size, centre in (
+        (1.0, (0.0, 0.0)),
+        (2.0, (0.0, 0.0)),
+        ((6.0, 1.0), (3.0, 0.0)),
+        (5.0, (0.0, 0.0)),
+        (10.0, (0.0, 0.0)),
+        (10.0, (20.0, 0.0)),
+    ):
         t = time.perf_counter()
         m = rt.ConeMosaic.generate(size_deg=size, center_deg=centre)
         dt = time.perf_counter() - t
@@ -45,8 +50,10 @@ def main():
                 eye = torch.zeros(b, 2)
                 t_moving = best_time(lambda: s32(x, eye_positions_deg=eye))
             for path, t in (("CSR (static)", t_static), ("grid_sample (eye movements)", t_moving)):
-                print(f"| {m.n_cones} | {n}x{n} | {wl.numel()} | {b} | {path} | {build:.2f} | {t * 1e3:.1f} | "
-                      f"{m.n_cones * b / t / 1e6:.1f} |")
+                print(
+                    f"| {m.n_cones} | {n}x{n} | {wl.numel()} | {b} | {path} | {build:.2f} | {t * 1e3:.1f} | "
+                    f"{m.n_cones * b / t / 1e6:.1f} |"
+                )
 
 
 if __name__ == "__main__":

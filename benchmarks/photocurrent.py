@@ -12,6 +12,7 @@ Run: ``.venv/bin/python benchmarks/photocurrent.py`` (about twelve minutes; ``--
 alone, about three). The machine is noisy: compare the columns of one run (each cell is the best and the
 median of 3 calls, interleaved with the other columns').
 """
+
 import sys
 import time
 from pathlib import Path
@@ -26,7 +27,7 @@ from reference import reference_current
 
 DARK = 86.15125
 LEVELS = (0.0, 1e2, 1e4, 1e6, 1e7)
-REPEATS = 3       # speed table: best and median of this many interleaved calls per cell
+REPEATS = 3  # speed table: best and median of this many interleaved calls per cell
 
 
 def trace(level, T=300, onset=50):
@@ -57,8 +58,12 @@ def main(speed_only=False):
         ("exponential (adaptive substeps)", "exponential", 1e-3, {"backend": "eager"}),
         ("exponential, C++ kernel (backend='native')", "exponential", 1e-3, {"backend": "native"}),
         ("exponential, fixed 1 step", "exponential", 1e-3, {"max_pde_change": None, "backend": "eager"}),
-        ("exponential, fixed 2 steps", "exponential", 1e-3, {"max_pde_change": None, "substeps": 2,
-                                                             "backend": "eager"}),
+        (
+            "exponential, fixed 2 steps",
+            "exponential",
+            1e-3,
+            {"max_pde_change": None, "substeps": 2, "backend": "eager"},
+        ),
         ("rk4", "rk4", 1e-3, {}),
         ("rk4", "rk4", 1e-4, {}),
         ("euler", "euler", 1e-4, {}),
@@ -90,8 +95,10 @@ def main(speed_only=False):
 
 
 def speed():
-    print("\n## Speed: exponential method, 50,000 cones × 1 s at 1 kHz (step to the level at 300 ms; noise: a "
-          "rate of 1e4 R*/s times e^N(0,1), new for every cone and step, from 300 ms)")
+    print(
+        "\n## Speed: exponential method, 50,000 cones × 1 s at 1 kHz (step to the level at 300 ms; noise: a "
+        "rate of 1e4 R*/s times e^N(0,1), new for every cone and step, from 300 ms)"
+    )
     print(f"(seconds per forward call, best / median of {REPEATS})")
     print("| level R*/s | dtype | eager s | torch.compile chunk s | C++ kernel s |")
     print("|---|---|---|---|---|")
@@ -103,25 +110,31 @@ def speed():
         return compiled(rate, dt_s=1e-3, initial="dark")
 
     for dtype in (torch.float32, torch.float64):
-        warm = torch.zeros(1, 40, 50_000, dtype=dtype)       # compiles the 8-step chunk ...
-        warm[:, 10:] = 1e7                                    # ... and the onset redo step
+        warm = torch.zeros(1, 40, 50_000, dtype=dtype)  # compiles the 8-step chunk ...
+        warm[:, 10:] = 1e7  # ... and the onset redo step
         with torch.no_grad():
             compiled_chunk(warm)
-            native(warm, dt_s=1e-3, initial="dark")          # builds (or loads) the kernel
+            native(warm, dt_s=1e-3, initial="dark")  # builds (or loads) the kernel
         noise = torch.Generator().manual_seed(0)
         for lv in (0.0, 1e2, 1e4, 1e6, 1e7, "noise"):
             rate = torch.zeros(1, 1000, 50_000, dtype=dtype)
-            if lv == "noise":       # every cone and step different: 1e4 R*/s times e^N(0, 1) from 300 ms
+            if lv == "noise":  # every cone and step different: 1e4 R*/s times e^N(0, 1) from 300 ms
                 rate[:, 300:] = 1e4 * torch.randn(1, 700, 50_000, generator=noise, dtype=dtype).exp()
             else:
                 rate[:, 300:] = lv
             times = [[], [], []]
-            for _ in range(REPEATS):            # interleaved, so a slow phase of the host hits every column
-                for fn, ts in zip((lambda x: eager(x, dt_s=1e-3, initial="dark"), compiled_chunk,
-                                   lambda x: native(x, dt_s=1e-3, initial="dark")), times):
+            for _ in range(REPEATS):  # interleaved, so a slow phase of the host hits every column
+                for fn, ts in zip(
+                    (
+                        lambda x: eager(x, dt_s=1e-3, initial="dark"),
+                        compiled_chunk,
+                        lambda x: native(x, dt_s=1e-3, initial="dark"),
+                    ),
+                    times,
+                ):
                     t = time.perf_counter()
                     with torch.no_grad():
-                        out = fn(rate)      # kept until timed: freeing 400 MB is not part of the call
+                        out = fn(rate)  # kept until timed: freeing 400 MB is not part of the call
                     ts.append(time.perf_counter() - t)
                     del out
             cells = " | ".join(f"{min(ts):.2f} / {float(np.median(ts)):.2f}" for ts in times)
@@ -135,13 +148,17 @@ def tradeoff(refs):
     print("|---|---|---|---|---|---|---|")
     for lv in (1e2, 1e4, 1e6):
         row = []
-        for method, dt, kw in (("exponential", 1e-3, {"backend": "eager"}),
-                               ("dopri5", 1e-3, {"rtol": 1e-6, "atol": 1e-9}), ("rk4", 1e-4, {})):
+        for method, dt, kw in (
+            ("exponential", 1e-3, {"backend": "eager"}),
+            ("dopri5", 1e-3, {"rtol": 1e-6, "atol": 1e-9}),
+            ("rk4", 1e-4, {}),
+        ):
             xx = trace(lv, T=int(round(0.3 / dt)), onset=int(round(0.05 / dt)))
             out, t, ok = run(method, xx, dt, torch.float64, n=1000, **kw)
             step = int(round(1e-3 / dt))
-            err = (np.abs(out[0, ::step, 0].numpy()[: len(refs[lv])] - refs[lv]).max() / DARK * 100 if ok
-                   else float("nan"))
+            err = (
+                np.abs(out[0, ::step, 0].numpy()[: len(refs[lv])] - refs[lv]).max() / DARK * 100 if ok else float("nan")
+            )
             row += [t / (1000 * 0.3), err]
         print(f"| {lv:.0e} | {row[0]:.2e} | {row[1]:.3f} | {row[2]:.2e} | {row[3]:.3f} | {row[4]:.2e} | {row[5]:.3f} |")
 

@@ -5,6 +5,7 @@ viewer with an sRGB monitor) the images differ in colour, and the mean spectrum 
 shows why. Writes ``outputs/01_display_variation.png`` and prints the mean luminance per display.
 Runs in a few seconds on a CPU.
 """
+
 from pathlib import Path
 
 import torch
@@ -26,11 +27,15 @@ def main():
     for name in displays:
         rad = rt.DisplayToSpectral(name, wavelengths_nm=wl)(rgb)
         y = rt.luminance_cd_m2(rad, wl)
-        print(f"{name:12s} mean luminance {float(y.mean()):7.2f} cd/m^2, pixel {rt.Display.load(name).pixel_size_deg:.4f} deg")
+        print(
+            f"{name:12s} mean luminance {float(y.mean()):7.2f} cd/m^2, "
+            f"pixel {rt.Display.load(name).pixel_size_deg:.4f} deg"
+        )
         renders.append(rt.radiance_to_srgb(rad, wl, white_luminance_cd_m2=float(y.max()))[0])
         spectra.append(rad[0, :, region[0], region[1]].mean(dim=(1, 2)))
     try:
         import matplotlib
+
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:

@@ -6,8 +6,9 @@ falls and apertures grow with eccentricity, so excitations per cone rise while t
 sparser sampling lower the modulation. Writes ``outputs/03_mosaic.png``; prints the mean excitation per
 cone type. Runs in a few seconds on a CPU.
 """
-from pathlib import Path
+
 import time
+from pathlib import Path
 
 import torch
 
@@ -24,13 +25,14 @@ def main():
     print(f"mosaic: {mosaic.n_cones} cones (L, M, S = {mosaic.type_counts()}) in {time.perf_counter() - t0:.2f} s")
     wl = rt.wavelengths_nm(400, 700, 10)
     pix = 1.0 / 60
-    h, w = 72, 372                                   # 1.2 x 6.2 deg at 1 arcmin: covers the strip
+    h, w = 72, 372  # 1.2 x 6.2 deg at 1 arcmin: covers the strip
     x, _ = scene.coordinates_deg((h, w), pix)
     pattern = scene.harmonic((h, w), pixel_size_deg=pix, cycles_per_deg=4.0, contrast=0.8, mean=0.5)
     display = rt.DisplayToSpectral("natural", wavelengths_nm=wl, mean_luminance_cd_m2=100.0, clip_negative=True)
     optics = rt.WavefrontOptics(wavelengths_nm=wl, pixel_size_deg=pix, image_size=(h, w))
-    sampler = rt.ConeMosaicSampling(mosaic, wavelengths_nm=wl, pixel_size_deg=pix, image_center_deg=(3.0, 0.0),
-                                    image_size=(h, w))
+    sampler = rt.ConeMosaicSampling(
+        mosaic, wavelengths_nm=wl, pixel_size_deg=pix, image_center_deg=(3.0, 0.0), image_size=(h, w)
+    )
     t0 = time.perf_counter()
     with torch.no_grad():
         excitations = sampler(optics(display(scene.to_rgb(pattern))))[0]
@@ -40,6 +42,7 @@ def main():
         print(f"  {name} cones: mean {float(excitations[sel].mean()):9.1f} R* per 5 ms")
     try:
         import matplotlib
+
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
@@ -56,8 +59,12 @@ def main():
     for k, (name, color) in enumerate(zip("LMS", ("tab:red", "tab:green", "tab:blue"))):
         sel = mosaic.cone_types == k
         idx = torch.bucketize(ecc[sel], bins) - 1
-        means = torch.stack([excitations[sel][idx == i].mean() if (idx == i).any() else torch.tensor(float("nan"))
-                             for i in range(centre.numel())])
+        means = torch.stack(
+            [
+                excitations[sel][idx == i].mean() if (idx == i).any() else torch.tensor(float("nan"))
+                for i in range(centre.numel())
+            ]
+        )
         axes[2].plot(centre, means, "o-", color=color, label=f"{name} mean")
     axes[2].set_xlabel("eccentricity (deg)")
     axes[2].set_ylabel("R* per 5 ms")

@@ -8,6 +8,7 @@ is trained with the CNN: the gradient reaches it through the photon noise (strai
 The baseline CNN sees the RGB image itself. The script prints both test accuracies, the learned defocus and
 the time per step, and writes ``outputs/06_train_through_front_end.png``. Runs in about a minute on a CPU.
 """
+
 from __future__ import annotations
 
 import time
@@ -23,12 +24,12 @@ from retinatorch.augmentation import RandomEye
 OUT = Path(__file__).resolve().parents[1] / "outputs"
 
 IMAGE_PX = 32
-PIXEL_DEG = 2 / 60                 # 32 px over 1.07 deg
+PIXEL_DEG = 2 / 60  # 32 px over 1.07 deg
 CYCLES_PER_DEG = 6.0
-TILT_DEG = 10.0                    # class 0: -10 deg, class 1: +10 deg from vertical
+TILT_DEG = 10.0  # class 0: -10 deg, class 1: +10 deg from vertical
 WAVELENGTHS_NM = (430.0, 470.0, 510.0, 550.0, 590.0, 630.0, 670.0)
 MEAN_LUMINANCE_CD_M2 = 50.0
-INTEGRATION_TIME_S = 0.05          # ~500 R* per L cone: photon noise limits the lowest contrasts
+INTEGRATION_TIME_S = 0.05  # ~500 R* per L cone: photon noise limits the lowest contrasts
 
 
 def gabor_batch(batch_size: int, generator: torch.Generator, *, contrast=(0.01, 0.2)):
@@ -36,9 +37,15 @@ def gabor_batch(batch_size: int, generator: torch.Generator, *, contrast=(0.01, 
     labels = torch.randint(2, (batch_size,), generator=generator)
     phase = 360 * torch.rand(batch_size, generator=generator, dtype=torch.float64)
     c = contrast[0] + (contrast[1] - contrast[0]) * torch.rand(batch_size, generator=generator, dtype=torch.float64)
-    pattern = scene.gabor(IMAGE_PX, pixel_size_deg=PIXEL_DEG, cycles_per_deg=CYCLES_PER_DEG,
-                          orientation_deg=(2 * labels - 1).to(torch.float64) * TILT_DEG, phase_deg=phase,
-                          contrast=c, gaussian_sigma_deg=0.2)
+    pattern = scene.gabor(
+        IMAGE_PX,
+        pixel_size_deg=PIXEL_DEG,
+        cycles_per_deg=CYCLES_PER_DEG,
+        orientation_deg=(2 * labels - 1).to(torch.float64) * TILT_DEG,
+        phase_deg=phase,
+        contrast=c,
+        gaussian_sigma_deg=0.2,
+    )
     return scene.to_rgb(pattern), labels
 
 
@@ -52,23 +59,41 @@ class EyeFrontEnd(nn.Module):
         self.display = rt.DisplayToSpectral("natural", wavelengths_nm=wl, mean_luminance_cd_m2=MEAN_LUMINANCE_CD_M2)
         # psf_radius_factor=4 keeps the PSF support small (speed); the sampling plan holds the drawn defocus
         # plus a learnable offset of up to 1 D
-        self.eye = RandomEye(wavelengths_nm=wl, pixel_size_deg=PIXEL_DEG, pupil_diameter_mm=3.0,
-                             pupil_range_mm=(2.0, 3.0), defocus_range_diopters=(-0.25, 0.25),
-                             astigmatism_range_um=(-0.03, 0.03), coefficient_clip_sd=1.5, max_defocus_diopters=1.25,
-                             psf_radius_factor=4.0, allow_negative_radiance=True)
+        self.eye = RandomEye(
+            wavelengths_nm=wl,
+            pixel_size_deg=PIXEL_DEG,
+            pupil_diameter_mm=3.0,
+            pupil_range_mm=(2.0, 3.0),
+            defocus_range_diopters=(-0.25, 0.25),
+            astigmatism_range_um=(-0.03, 0.03),
+            coefficient_clip_sd=1.5,
+            max_defocus_diopters=1.25,
+            psf_radius_factor=4.0,
+            allow_negative_radiance=True,
+        )
         size_deg = 0.85 * IMAGE_PX * PIXEL_DEG
         mosaic = rt.ConeMosaic.generate(size_deg=size_deg, seed=seed)
-        self.sampler = rt.ConeMosaicSampling(mosaic, wavelengths_nm=wl, pixel_size_deg=PIXEL_DEG, noise="poisson",
-                                             integration_time_s=INTEGRATION_TIME_S, image_size=(IMAGE_PX, IMAGE_PX), allow_negative_irradiance=True)
+        self.sampler = rt.ConeMosaicSampling(
+            mosaic,
+            wavelengths_nm=wl,
+            pixel_size_deg=PIXEL_DEG,
+            noise="poisson",
+            integration_time_s=INTEGRATION_TIME_S,
+            image_size=(IMAGE_PX, IMAGE_PX),
+            allow_negative_irradiance=True,
+        )
         self.to_image = rt.MosaicToImage(mosaic, 24, mode="lms")
         self.defocus_diopters = nn.Parameter(torch.tensor(float(initial_defocus_diopters)))
         # each cone's mean excitation for the uniform grey field (apertures grow with eccentricity, S cones
         # are absent from the central 0.3 deg): responses are divided by it to give cone contrasts
         with torch.no_grad():
             grey = torch.full((1, 3, IMAGE_PX, IMAGE_PX), 0.5, dtype=torch.float64)
-            ident = {"zernike_um": self.eye.mean_um[None], "defocus_diopters": torch.zeros(1, dtype=torch.float64),
-                     "pupil_diameter_mm": torch.full((1,), self.eye.optics.pupil_diameter_mm, dtype=torch.float64),
-                     "batch_prob": torch.zeros(1, dtype=torch.bool)}
+            ident = {
+                "zernike_um": self.eye.mean_um[None],
+                "defocus_diopters": torch.zeros(1, dtype=torch.float64),
+                "pupil_diameter_mm": torch.full((1,), self.eye.optics.pupil_diameter_mm, dtype=torch.float64),
+                "batch_prob": torch.zeros(1, dtype=torch.bool),
+            }
             background = self.sampler.mean_excitations(self.eye(self.display(grey), params=ident))[0]
         self.register_buffer("background", background)
 
@@ -85,9 +110,15 @@ class EyeFrontEnd(nn.Module):
 
 def small_cnn(in_channels: int) -> nn.Module:
     return nn.Sequential(
-        nn.Conv2d(in_channels, 16, 5, padding=2), nn.ReLU(), nn.MaxPool2d(2),
-        nn.Conv2d(16, 16, 3, padding=1), nn.ReLU(), nn.AdaptiveAvgPool2d(4),
-        nn.Flatten(), nn.Linear(256, 2))
+        nn.Conv2d(in_channels, 16, 5, padding=2),
+        nn.ReLU(),
+        nn.MaxPool2d(2),
+        nn.Conv2d(16, 16, 3, padding=1),
+        nn.ReLU(),
+        nn.AdaptiveAvgPool2d(4),
+        nn.Flatten(),
+        nn.Linear(256, 2),
+    )
 
 
 class Observer(nn.Module):
@@ -103,14 +134,25 @@ class Observer(nn.Module):
         return self.cnn(x)
 
 
-def train(model: Observer, *, steps: int, batch_size: int, seed: int = 0, lr: float = 3e-3,
-          fixed_batch: bool = False, log_every: int = 0, contrast=(0.01, 0.2)):
+def train(
+    model: Observer,
+    *,
+    steps: int,
+    batch_size: int,
+    seed: int = 0,
+    lr: float = 3e-3,
+    fixed_batch: bool = False,
+    log_every: int = 0,
+    contrast=(0.01, 0.2),
+):
     """Adam on cross-entropy; returns the per-step losses (``fixed_batch``: the same images every step)."""
     data_gen = torch.Generator().manual_seed(seed)
     noise_gen = torch.Generator().manual_seed(seed + 1)
-    opt = torch.optim.Adam([{"params": model.cnn.parameters()}] +
-                           ([{"params": [model.front_end.defocus_diopters], "lr": 0.05}]
-                            if model.front_end is not None else []), lr=lr)
+    opt = torch.optim.Adam(
+        [{"params": model.cnn.parameters()}]
+        + ([{"params": [model.front_end.defocus_diopters], "lr": 0.05}] if model.front_end is not None else []),
+        lr=lr,
+    )
     batch = gabor_batch(batch_size, data_gen, contrast=contrast) if fixed_batch else None
     losses = []
     for step in range(steps):
@@ -121,8 +163,11 @@ def train(model: Observer, *, steps: int, batch_size: int, seed: int = 0, lr: fl
         opt.step()
         losses.append(float(loss.detach()))
         if log_every and (step + 1) % log_every == 0:
-            extra = (f", defocus {float(model.front_end.defocus_diopters.detach()):+.2f} D"
-                     if model.front_end is not None else "")
+            extra = (
+                f", defocus {float(model.front_end.defocus_diopters.detach()):+.2f} D"
+                if model.front_end is not None
+                else ""
+            )
             print(f"  step {step + 1:3d}: loss {sum(losses[-log_every:]) / log_every:.3f}{extra}")
     return losses
 
@@ -139,8 +184,10 @@ def main(steps: int = 60, batch_size: int = 16):
     torch.manual_seed(0)
     t = time.perf_counter()
     eye_model = Observer(EyeFrontEnd())
-    print(f"front end: {eye_model.front_end.sampler.n_cones} cones, {len(WAVELENGTHS_NM)} wavelengths, PSF "
-          f"{eye_model.front_end.eye.optics.psf_size_px} px; built in {time.perf_counter() - t:.1f} s")
+    print(
+        f"front end: {eye_model.front_end.sampler.n_cones} cones, {len(WAVELENGTHS_NM)} wavelengths, PSF "
+        f"{eye_model.front_end.eye.optics.psf_size_px} px; built in {time.perf_counter() - t:.1f} s"
+    )
     print("training through the front end (RandomEye + Poisson noise):")
     t = time.perf_counter()
     eye_losses = train(eye_model, steps=steps, batch_size=batch_size, log_every=10)
@@ -150,12 +197,16 @@ def main(steps: int = 60, batch_size: int = 16):
     rgb_losses = train(rgb_model, steps=steps, batch_size=batch_size)
     t_rgb = (time.perf_counter() - t) / steps
     acc_eye, acc_rgb = accuracy(eye_model), accuracy(rgb_model)
-    print(f"test accuracy (256 Gabors, ±{TILT_DEG:g} deg, contrast 0.01-0.2, {MEAN_LUMINANCE_CD_M2:g} cd/m2, {INTEGRATION_TIME_S * 1e3:g} ms): "
-          f"through the eye {acc_eye:.1%}, RGB baseline {acc_rgb:.1%}")
+    print(
+        f"test accuracy (256 Gabors, ±{TILT_DEG:g} deg, contrast 0.01-0.2, {MEAN_LUMINANCE_CD_M2:g} cd/m2, "
+        f"{INTEGRATION_TIME_S * 1e3:g} ms): "
+        f"through the eye {acc_eye:.1%}, RGB baseline {acc_rgb:.1%}"
+    )
     print(f"learned defocus: {float(eye_model.front_end.defocus_diopters.detach()):+.2f} D (started at +0.60 D)")
     print(f"time per step (batch {batch_size}): front end + CNN {t_eye * 1e3:.0f} ms, RGB CNN {t_rgb * 1e3:.0f} ms")
     try:
         import matplotlib
+
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:

@@ -1,4 +1,5 @@
 """``python -m retinatorch evaluate ...`` (see :mod:`retinatorch.evaluate`)."""
+
 import sys
 
 from .evaluate import main

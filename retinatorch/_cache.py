@@ -13,9 +13,11 @@ under ``torch.compile`` (Dynamo does not guard on ``_version``, so a compiled gr
 from before an in-place edit): the value is then computed each call. Copies (``copy.deepcopy``,
 ``pickle``) start with an empty cache.
 """
+
 from __future__ import annotations
 
-from typing import Any, Callable, Hashable, Sequence
+from collections.abc import Hashable, Sequence
+from typing import Any, Callable
 
 import torch
 
@@ -30,8 +32,9 @@ class DerivedCache:
     def __init__(self):
         self._entries: dict = {}
 
-    def get(self, name: str, sources: Sequence[torch.Tensor | None], build: Callable[[], Any],
-            key: Hashable = ()) -> Any:
+    def get(
+        self, name: str, sources: Sequence[torch.Tensor | None], build: Callable[[], Any], key: Hashable = ()
+    ) -> Any:
         """The value ``build()`` for ``sources`` and ``key``, rebuilt when any source changed.
 
         Args:
@@ -46,8 +49,12 @@ class DerivedCache:
             return build()
         stamp = tuple((s, s._version) if s is not None else (None, None) for s in sources)
         entry = self._entries.get(name)
-        if entry is not None and entry[1] == key and len(entry[0]) == len(stamp) and all(
-                a is b and va == vb for (a, va), (b, vb) in zip(entry[0], stamp)):
+        if (
+            entry is not None
+            and entry[1] == key
+            and len(entry[0]) == len(stamp)
+            and all(a is b and va == vb for (a, va), (b, vb) in zip(entry[0], stamp))
+        ):
             return entry[2]
         value = build()
         self._entries[name] = (stamp, key, value)

@@ -6,12 +6,13 @@ it (a host synchronisation). They can be switched off, as kornia allows, with
 environment, and are skipped while ``torch.compile`` traces. Checks of types, shapes and arguments (no
 data read) always run.
 """
+
 from __future__ import annotations
 
 import contextlib
 import math
 import os
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 
@@ -91,7 +92,7 @@ def _extremes(x: torch.Tensor):
 
 
 def _all_finite(x: torch.Tensor) -> bool:
-    if x.is_floating_point():                       # one pass: NaN and ±inf show in the extremes
+    if x.is_floating_point():  # one pass: NaN and ±inf show in the extremes
         ext = _extremes(x)
         return ext is None or (math.isfinite(ext[0]) and math.isfinite(ext[1]))
     return bool(torch.isfinite(x).all())
@@ -100,8 +101,9 @@ def _all_finite(x: torch.Tensor) -> bool:
 def _all_finite_within(x: torch.Tensor, lo: float, hi: float | None = None) -> bool:
     """Whether a float tensor is finite and in ``[lo, hi]`` (``hi=None``: ``>= lo``), in one pass."""
     ext = _extremes(x)
-    return ext is None or (math.isfinite(ext[0]) and math.isfinite(ext[1]) and ext[0] >= lo
-                           and (hi is None or ext[1] <= hi))
+    return ext is None or (
+        math.isfinite(ext[0]) and math.isfinite(ext[1]) and ext[0] >= lo and (hi is None or ext[1] <= hi)
+    )
 
 
 def check_finite(x: torch.Tensor, name: str) -> torch.Tensor:
@@ -117,8 +119,9 @@ def check_finite(x: torch.Tensor, name: str) -> torch.Tensor:
 def check_ndim(x: torch.Tensor, name: str, ndim: int | Sequence[int], layout: str) -> torch.Tensor:
     allowed = (ndim,) if isinstance(ndim, int) else tuple(ndim)
     if x.ndim not in allowed:
-        raise ValueError(f"{name} must have shape {layout} ({' or '.join(map(str, allowed))} dims), "
-                         f"got shape {tuple(x.shape)}")
+        raise ValueError(
+            f"{name} must have shape {layout} ({' or '.join(map(str, allowed))} dims), got shape {tuple(x.shape)}"
+        )
     return x
 
 
@@ -165,3 +168,13 @@ def check_choice(value, name: str, choices: Sequence[str]) -> str:
     if value not in choices:
         raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}")
     return value
+
+
+def resolve_defaults(params, cls, **values) -> tuple:
+    """A layer's defaults dataclass and its arguments: ``(params, {name: value})`` where every value left None is
+    taken from ``params`` (an instance of ``cls``; None: ``cls()``). TypeError names ``params`` otherwise."""
+    if params is None:
+        params = cls()
+    if not isinstance(params, cls):
+        raise TypeError(f"params must be a {cls.__name__} or None, got {type(params).__name__}")
+    return params, {name: getattr(params, name) if value is None else value for name, value in values.items()}

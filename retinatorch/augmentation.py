@@ -23,6 +23,7 @@ with the given generator, which must live on that device (``torch.Generator(devi
 be on the layer's device too. ``params`` given by the caller may be anywhere: they are moved to the input's
 device.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -39,8 +40,16 @@ from .mosaic import ConeMosaicSampling, FixationalEyeMovements
 from .optics import WavefrontOptics, WavefrontOpticsDefaults, sample_thibos_zernike
 from .scene import Display, DisplayToSpectral
 
-__all__ = ["RandomEye", "RandomDisplay", "RandomLuminance", "RandomFixation", "RandomEyeDefaults",
-           "RandomDisplayDefaults", "RandomLuminanceDefaults", "RandomFixationDefaults"]
+__all__ = [
+    "RandomEye",
+    "RandomDisplay",
+    "RandomLuminance",
+    "RandomFixation",
+    "RandomEyeDefaults",
+    "RandomDisplayDefaults",
+    "RandomLuminanceDefaults",
+    "RandomFixationDefaults",
+]
 
 
 # ----- defaults (the only place they live) -----
@@ -115,16 +124,20 @@ def _check_generator(generator, device, owner: str):
     if not isinstance(generator, torch.Generator):
         raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
     if not _same_device(generator.device, device):
-        raise ValueError(f"generator is on {generator.device} but {owner} is on {device}: pass "
-                         f"torch.Generator(device={str(torch.device(device).type)!r})")
+        raise ValueError(
+            f"generator is on {generator.device} but {owner} is on {device}: pass "
+            f"torch.Generator(device={str(torch.device(device).type)!r})"
+        )
     return generator
 
 
 def _check_on(x: torch.Tensor, name: str, device, owner: str) -> torch.Tensor:
     """Raise unless tensor ``x`` is on ``device`` (that of ``owner``)."""
     if not _same_device(x.device, device):
-        raise ValueError(f"{name} is on {x.device} but {owner} is on {device}: move the input or the layer "
-                         f"(.to(device)) so they share a device")
+        raise ValueError(
+            f"{name} is on {x.device} but {owner} is on {device}: move the input or the layer "
+            f"(.to(device)) so they share a device"
+        )
     return x
 
 
@@ -168,8 +181,9 @@ class _Random(nn.Module):
         return fn(batch_size)
 
     def _batch_prob(self, batch_size: int, generator, device) -> torch.Tensor:
-        return self._draw(batch_size, lambda n: torch.rand(n, generator=generator, dtype=torch.float64,
-                                                           device=device) < self.p)
+        return self._draw(
+            batch_size, lambda n: torch.rand(n, generator=generator, dtype=torch.float64, device=device) < self.p
+        )
 
     def _check_input(self, x: torch.Tensor, name: str) -> torch.Tensor:
         _checks.check_tensor(x, name)
@@ -181,8 +195,14 @@ class _Random(nn.Module):
     def apply(self, x: torch.Tensor, params: dict) -> torch.Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def forward(self, x: torch.Tensor, *, generator: torch.Generator | None = None, params: dict | None = None,
-                return_params: bool = False):
+    def forward(
+        self,
+        x: torch.Tensor,
+        *,
+        generator: torch.Generator | None = None,
+        params: dict | None = None,
+        return_params: bool = False,
+    ):
         self._check_input(x, "input")
         self._generator_device(generator)
         if params is None:
@@ -242,29 +262,52 @@ class RandomEye(_Random):
         (torch.Size([2, 3, 16, 16]), torch.Size([2, 15]))
     """
 
-    def __init__(self, params: RandomEyeDefaults | None = None, *, wavelengths_nm, pixel_size_deg: float,
-                 pupil_diameter_mm: float | None = None, pupil_range_mm=None, defocus_range_diopters=None,
-                 astigmatism_range_um=None, coefficient_clip_sd: float | None = None,
-                 max_defocus_diopters: float | None = None, p: float | None = None, same_on_batch: bool | None = None,
-                 **optics_kwargs):
-        params = _resolve(params, RandomEyeDefaults, pupil_diameter_mm=pupil_diameter_mm,
-                          pupil_range_mm=pupil_range_mm, defocus_range_diopters=defocus_range_diopters,
-                          astigmatism_range_um=astigmatism_range_um, coefficient_clip_sd=coefficient_clip_sd,
-                          max_defocus_diopters=max_defocus_diopters, p=p, same_on_batch=same_on_batch)
+    def __init__(
+        self,
+        params: RandomEyeDefaults | None = None,
+        *,
+        wavelengths_nm,
+        pixel_size_deg: float,
+        pupil_diameter_mm: float | None = None,
+        pupil_range_mm=None,
+        defocus_range_diopters=None,
+        astigmatism_range_um=None,
+        coefficient_clip_sd: float | None = None,
+        max_defocus_diopters: float | None = None,
+        p: float | None = None,
+        same_on_batch: bool | None = None,
+        **optics_kwargs,
+    ):
+        params = _resolve(
+            params,
+            RandomEyeDefaults,
+            pupil_diameter_mm=pupil_diameter_mm,
+            pupil_range_mm=pupil_range_mm,
+            defocus_range_diopters=defocus_range_diopters,
+            astigmatism_range_um=astigmatism_range_um,
+            coefficient_clip_sd=coefficient_clip_sd,
+            max_defocus_diopters=max_defocus_diopters,
+            p=p,
+            same_on_batch=same_on_batch,
+        )
         super().__init__(params.p, params.same_on_batch)
         self.params = params
         pupil = float(params.pupil_diameter_mm)
         if pupil not in zdata.THIBOS_PUPILS_MM:
-            raise ValueError(f"pupil_diameter_mm must be a Thibos measurement pupil {zdata.THIBOS_PUPILS_MM}, "
-                             f"got {params.pupil_diameter_mm}")
+            raise ValueError(
+                f"pupil_diameter_mm must be a Thibos measurement pupil {zdata.THIBOS_PUPILS_MM}, "
+                f"got {params.pupil_diameter_mm}"
+            )
         if params.pupil_range_mm is None:
             self.pupil_range = None
             calc = pupil
         else:
             lo, hi = (float(v) for v in params.pupil_range_mm)
             if not (math.isfinite(lo) and 0 < lo <= hi <= pupil):
-                raise ValueError(f"pupil_range_mm must be (low, high) with 0 < low <= high <= pupil_diameter_mm "
-                                 f"({pupil}), got {params.pupil_range_mm}")
+                raise ValueError(
+                    f"pupil_range_mm must be (low, high) with 0 < low <= high <= pupil_diameter_mm "
+                    f"({pupil}), got {params.pupil_range_mm}"
+                )
             self.pupil_range = (lo, hi)
             calc = hi
         self.defocus_range = _range(params.defocus_range_diopters, "defocus_range_diopters")
@@ -285,17 +328,27 @@ class RandomEye(_Random):
         if params.max_defocus_diopters is not None:
             m = float(params.max_defocus_diopters)
             if not math.isfinite(m) or m < max_defocus:
-                raise ValueError(f"max_defocus_diopters must be >= the defocus range's largest magnitude "
-                                 f"({max_defocus}), got {params.max_defocus_diopters}")
+                raise ValueError(
+                    f"max_defocus_diopters must be >= the defocus range's largest magnitude "
+                    f"({max_defocus}), got {params.max_defocus_diopters}"
+                )
             max_defocus = m
         factor = optics_kwargs.pop("psf_radius_factor", None)
         factor = params.optics.psf_radius_factor if factor is None else float(factor)
         if self.pupil_range is not None:
             factor = factor * self.pupil_range[1] / self.pupil_range[0]
         #: the optics holding the sampling plan (built for the worst eye allowed); its buffers set the device
-        self.optics = WavefrontOptics(params.optics, wavelengths_nm=wavelengths_nm, pixel_size_deg=pixel_size_deg,
-                                      zernike_um=worst, measured_pupil_diameter_mm=pupil, pupil_diameter_mm=calc,
-                                      defocus_diopters=max_defocus, psf_radius_factor=factor, **optics_kwargs)
+        self.optics = WavefrontOptics(
+            params.optics,
+            wavelengths_nm=wavelengths_nm,
+            pixel_size_deg=pixel_size_deg,
+            zernike_um=worst,
+            measured_pupil_diameter_mm=pupil,
+            pupil_diameter_mm=calc,
+            defocus_diopters=max_defocus,
+            psf_radius_factor=factor,
+            **optics_kwargs,
+        )
 
     def generate_parameters(self, batch_size: int, generator: torch.Generator | None = None) -> dict:
         """Per-sample eyes, drawn on this layer's device with ``generator`` (which must live there).
@@ -340,8 +393,10 @@ class RandomEye(_Random):
         z = _param(params, "zernike_um", dev, torch.float64)
         d = _param(params, "defocus_diopters", dev, torch.float64)
         if z.ndim != 2 or z.shape[0] != radiance.shape[0]:
-            raise ValueError(f"params['zernike_um'] must be (B, J) with B = {radiance.shape[0]} (the radiance batch), "
-                             f"got shape {tuple(z.shape)}")
+            raise ValueError(
+                f"params['zernike_um'] must be (B, J) with B = {radiance.shape[0]} (the radiance batch), "
+                f"got shape {tuple(z.shape)}"
+            )
         pupils = params.get("pupil_diameter_mm")
         if pupils is not None:
             pupils = _param(params, "pupil_diameter_mm", dev, torch.float64)
@@ -386,23 +441,40 @@ class RandomDisplay(_Random):
         torch.Size([2, 7, 8, 8])
     """
 
-    def __init__(self, params: RandomDisplayDefaults | None = None, *, wavelengths_nm, displays=None,
-                 mean_luminance_cd_m2: float | None = None, p: float | None = None,
-                 same_on_batch: bool | None = None):
-        params = _resolve(params, RandomDisplayDefaults, displays=None if displays is None else tuple(displays),
-                          mean_luminance_cd_m2=mean_luminance_cd_m2, p=p, same_on_batch=same_on_batch)
+    def __init__(
+        self,
+        params: RandomDisplayDefaults | None = None,
+        *,
+        wavelengths_nm,
+        displays=None,
+        mean_luminance_cd_m2: float | None = None,
+        p: float | None = None,
+        same_on_batch: bool | None = None,
+    ):
+        params = _resolve(
+            params,
+            RandomDisplayDefaults,
+            displays=None if displays is None else tuple(displays),
+            mean_luminance_cd_m2=mean_luminance_cd_m2,
+            p=p,
+            same_on_batch=same_on_batch,
+        )
         super().__init__(params.p, params.same_on_batch)
         self.params = params
         displays = params.displays
         if displays is None:
-            displays = ["natural"] + [n for n in Display.available()
-                                      if n != "natural" and Display.load(n).n_primaries == 3]
+            displays = ["natural"] + [
+                n for n in Display.available() if n != "natural" and Display.load(n).n_primaries == 3
+            ]
         self.displays = list(displays)
         if not self.displays:
             raise ValueError("displays must name at least one display")
-        self.layers = nn.ModuleList([DisplayToSpectral(n, wavelengths_nm=wavelengths_nm,
-                                                       mean_luminance_cd_m2=params.mean_luminance_cd_m2)
-                                     for n in self.displays])
+        self.layers = nn.ModuleList(
+            [
+                DisplayToSpectral(n, wavelengths_nm=wavelengths_nm, mean_luminance_cd_m2=params.mean_luminance_cd_m2)
+                for n in self.displays
+            ]
+        )
         for name, layer in zip(self.displays, self.layers):
             if layer.n_primaries != 3:
                 raise ValueError(f"display {name!r} has {layer.n_primaries} primaries; RandomDisplay takes RGB")
@@ -410,8 +482,7 @@ class RandomDisplay(_Random):
     def generate_parameters(self, batch_size: int, generator: torch.Generator | None = None) -> dict:
         """Per-sample display indices, drawn on this layer's device with ``generator`` (which must live there)."""
         dev = self._generator_device(generator)
-        idx = self._draw(batch_size, lambda n: torch.randint(len(self.displays), (n,), generator=generator,
-                                                             device=dev))
+        idx = self._draw(batch_size, lambda n: torch.randint(len(self.displays), (n,), generator=generator, device=dev))
         keep = self._batch_prob(batch_size, generator, dev)
         return {"display_index": torch.where(keep, idx, torch.zeros_like(idx)), "batch_prob": keep}
 
@@ -420,8 +491,9 @@ class RandomDisplay(_Random):
         self._check_input(rgb, "rgb")
         idx = _param(params, "display_index", rgb.device, torch.long)
         if idx.shape != rgb.shape[:1]:
-            raise ValueError(f"params['display_index'] must be (B,) with B = {rgb.shape[0]}, got shape "
-                             f"{tuple(idx.shape)}")
+            raise ValueError(
+                f"params['display_index'] must be (B,) with B = {rgb.shape[0]}, got shape {tuple(idx.shape)}"
+            )
         out = None
         for k in torch.unique(idx).tolist():
             if not 0 <= k < len(self.layers):
@@ -464,13 +536,21 @@ class RandomLuminance(_Random):
         100.0
     """
 
-    def __init__(self, params: RandomLuminanceDefaults | None = None, *, wavelengths_nm, log10_range_cd_m2=None,
-                 p: float | None = None, same_on_batch: bool | None = None):
-        params = _resolve(params, RandomLuminanceDefaults, log10_range_cd_m2=log10_range_cd_m2, p=p,
-                          same_on_batch=same_on_batch)
+    def __init__(
+        self,
+        params: RandomLuminanceDefaults | None = None,
+        *,
+        wavelengths_nm,
+        log10_range_cd_m2=None,
+        p: float | None = None,
+        same_on_batch: bool | None = None,
+    ):
+        params = _resolve(
+            params, RandomLuminanceDefaults, log10_range_cd_m2=log10_range_cd_m2, p=p, same_on_batch=same_on_batch
+        )
         super().__init__(params.p, params.same_on_batch)
         self.params = params
-        wl = _checks.as_tensor(wavelengths_nm, "wavelengths_nm", dtype=torch.float64).clone()   # never the caller's
+        wl = _checks.as_tensor(wavelengths_nm, "wavelengths_nm", dtype=torch.float64).clone()  # never the caller's
         self.register_buffer("wavelengths_nm", wl)
         self.register_buffer("luminance_weights", luminance_weights(wl))
         self.log10_range = _range(params.log10_range_cd_m2, "log10_range_cd_m2")
@@ -486,11 +566,14 @@ class RandomLuminance(_Random):
         """Per-sample mean luminances, drawn on this layer's device with ``generator`` (which must live there)."""
         dev = self._generator_device(generator)
         lo, hi = self.log10_range
-        u = self._draw(batch_size, lambda n: lo + (hi - lo) * torch.rand(n, generator=generator,
-                                                                          dtype=torch.float64, device=dev))
+        u = self._draw(
+            batch_size, lambda n: lo + (hi - lo) * torch.rand(n, generator=generator, dtype=torch.float64, device=dev)
+        )
         keep = self._batch_prob(batch_size, generator, dev)
-        return {"mean_luminance_cd_m2": torch.where(keep, 10.0 ** u, torch.full_like(u, float("nan"))),
-                "batch_prob": keep}
+        return {
+            "mean_luminance_cd_m2": torch.where(keep, 10.0**u, torch.full_like(u, float("nan"))),
+            "batch_prob": keep,
+        }
 
     def apply(self, radiance: torch.Tensor, params: dict) -> torch.Tensor:
         """``radiance`` scaled per image to ``params["mean_luminance_cd_m2"]`` where ``params["batch_prob"]``."""
@@ -500,7 +583,7 @@ class RandomLuminance(_Random):
         target = _param(params, "mean_luminance_cd_m2", dev, dt)
         keep = _param(params, "batch_prob", dev, torch.bool)
         w = self.luminance_weights.to(device=dev, dtype=dt)
-        mean_y = torch.tensordot(radiance.mean(dim=(-2, -1)), w, dims=([1], [0]))          # (B,) cd/m²
+        mean_y = torch.tensordot(radiance.mean(dim=(-2, -1)), w, dims=([1], [0]))  # (B,) cd/m²
         if _checks.input_checks_enabled() and bool(((mean_y <= 0) & keep).any()):
             raise ValueError("images with zero mean luminance cannot be scaled to a mean luminance")
         scale = torch.where(keep, target / mean_y.clamp(min=torch.finfo(dt).tiny), torch.ones_like(mean_y))
@@ -543,17 +626,33 @@ class RandomFixation(_Random):
         True
     """
 
-    def __init__(self, sampler: ConeMosaicSampling, params: RandomFixationDefaults | None = None, *,
-                 max_offset_deg: float | None = None, eye_movements: FixationalEyeMovements | None = None,
-                 sample_time_s: float | None = None, p: float | None = None, same_on_batch: bool | None = None):
-        params = _resolve(params, RandomFixationDefaults, max_offset_deg=max_offset_deg, eye_movements=eye_movements,
-                          sample_time_s=sample_time_s, p=p, same_on_batch=same_on_batch)
+    def __init__(
+        self,
+        sampler: ConeMosaicSampling,
+        params: RandomFixationDefaults | None = None,
+        *,
+        max_offset_deg: float | None = None,
+        eye_movements: FixationalEyeMovements | None = None,
+        sample_time_s: float | None = None,
+        p: float | None = None,
+        same_on_batch: bool | None = None,
+    ):
+        params = _resolve(
+            params,
+            RandomFixationDefaults,
+            max_offset_deg=max_offset_deg,
+            eye_movements=eye_movements,
+            sample_time_s=sample_time_s,
+            p=p,
+            same_on_batch=same_on_batch,
+        )
         super().__init__(params.p, params.same_on_batch)
         if not isinstance(sampler, ConeMosaicSampling):
             raise TypeError(f"sampler must be a ConeMosaicSampling, got {type(sampler).__name__}")
         if params.eye_movements is not None and not isinstance(params.eye_movements, FixationalEyeMovements):
-            raise TypeError(f"eye_movements must be a FixationalEyeMovements or None, got "
-                            f"{type(params.eye_movements).__name__}")
+            raise TypeError(
+                f"eye_movements must be a FixationalEyeMovements or None, got {type(params.eye_movements).__name__}"
+            )
         self.params = params
         self.sampler = sampler
         self.max_offset_deg = float(params.max_offset_deg)
@@ -562,8 +661,9 @@ class RandomFixation(_Random):
         self.eye_movements = params.eye_movements
         self.sample_time_s = _checks.check_positive_scalar(params.sample_time_s, "sample_time_s")
 
-    def generate_parameters(self, batch_size: int, generator: torch.Generator | None = None,
-                            frames: int | None = None) -> dict:
+    def generate_parameters(
+        self, batch_size: int, generator: torch.Generator | None = None, frames: int | None = None
+    ) -> dict:
         """Per-sample offsets (and paths for ``frames`` video frames), drawn on the sampler's device with
         ``generator`` (which must live there)."""
         dev = self._generator_device(generator)
@@ -583,9 +683,16 @@ class RandomFixation(_Random):
             if em is None:
                 path = torch.zeros(batch_size, frames, 2, **f64)
             else:
-                path = self._draw(batch_size, lambda n: em.sample(
-                    n, duration_s=frames * self.sample_time_s, sample_time_s=self.sample_time_s, generator=generator,
-                    device=dev))
+                path = self._draw(
+                    batch_size,
+                    lambda n: em.sample(
+                        n,
+                        duration_s=frames * self.sample_time_s,
+                        sample_time_s=self.sample_time_s,
+                        generator=generator,
+                        device=dev,
+                    ),
+                )
             params["path_deg"] = torch.where(keep[:, None, None], path, torch.zeros_like(path)) + offset[:, None]
         return params
 
@@ -593,11 +700,12 @@ class RandomFixation(_Random):
         """The generator of the sampler's noise: seeded by one draw from ``generator`` (None stays None)."""
         if generator is None or self.sampler.noise == "none":
             return generator
-        seed = int(torch.randint(0, 2 ** 62, (1,), generator=generator, device=generator.device))
+        seed = int(torch.randint(0, 2**62, (1,), generator=generator, device=generator.device))
         return torch.Generator(device=generator.device).manual_seed(seed)
 
-    def forward(self, x, *, generator: torch.Generator | None = None, params: dict | None = None,
-                return_params: bool = False):
+    def forward(
+        self, x, *, generator: torch.Generator | None = None, params: dict | None = None, return_params: bool = False
+    ):
         self._check_input(x, "irradiance")
         self._generator_device(generator)
         noise_generator = self._noise_generator(generator)
@@ -606,8 +714,9 @@ class RandomFixation(_Random):
         out = self.apply(x, params, generator=noise_generator)
         return (out, params) if return_params else out
 
-    def apply(self, irradiance: torch.Tensor, params: dict, *,
-              generator: torch.Generator | None = None) -> torch.Tensor:
+    def apply(
+        self, irradiance: torch.Tensor, params: dict, *, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """Excitations at the placements in ``params``; a noisy sampler draws its noise with ``generator``."""
         self._check_input(irradiance, "irradiance")
         _check_generator(generator, irradiance.device, type(self).__name__)

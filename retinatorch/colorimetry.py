@@ -39,7 +39,7 @@ import torch
 from . import _checks
 from .constants import HC_J_NM, MAX_LUMINOUS_EFFICACY_LM_W
 from .datasets import cie as _cie
-from .spectral import srgb_encode, wavelength_weights_nm
+from .spectral import _check_dim, srgb_encode, wavelength_weights_nm
 
 __all__ = [
     "luminance_weights",
@@ -57,14 +57,6 @@ def _grid(wavelengths_nm, device=None) -> torch.Tensor:
     wl = _checks.as_tensor(wavelengths_nm, "wavelengths_nm")
     wavelength_weights_nm(wl)  # validates: 1-D, finite, strictly increasing, real
     return wl.to(device=wl.device if device is None else device, dtype=torch.float64)
-
-
-def _check_dim(x: torch.Tensor, dim: int, name: str) -> int:
-    if isinstance(dim, bool) or not isinstance(dim, int):
-        raise TypeError(f"dim must be an int, got {type(dim).__name__}")
-    if not -x.ndim <= dim < x.ndim:
-        raise ValueError(f"dim must be in [{-x.ndim}, {x.ndim}) for {name} of shape {tuple(x.shape)}, got {dim}")
-    return dim % x.ndim
 
 
 def _check_table(table, name: str, shape: tuple, layout: str) -> torch.Tensor:

@@ -12,6 +12,7 @@
   (e.g. ``torchrun --nproc_per_node 2 -m retinatorch evaluate ...``) each rank takes every
   ``world_size``-th image and writes ``FILE.rankK.npz``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -91,9 +92,19 @@ def _collate(batch):
     return batch
 
 
-def evaluate(images, out, *, preset: str = "human-2deg", batch_size: int = 8, device: str = "cpu",
-             workers: int = 0, progress: bool = True, rank: int | None = None, world_size: int | None = None,
-             log=print) -> dict:
+def evaluate(
+    images,
+    out,
+    *,
+    preset: str = "human-2deg",
+    batch_size: int = 8,
+    device: str = "cpu",
+    workers: int = 0,
+    progress: bool = True,
+    rank: int | None = None,
+    world_size: int | None = None,
+    log=print,
+) -> dict:
     """Run the evaluation (module docstring); returns a summary dict."""
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
@@ -117,12 +128,14 @@ def evaluate(images, out, *, preset: str = "human-2deg", batch_size: int = 8, de
                 failed, reasons = list(z["failed"]), list(z["failed_reasons"])
     skip = set(done_names) | set(failed)
     todo = [it for it in items if it[0] not in skip]
-    loader = torch.utils.data.DataLoader(_Images(todo, cfg["image_size"]), batch_size=batch_size,
-                                         num_workers=workers, collate_fn=_collate)
+    loader = torch.utils.data.DataLoader(
+        _Images(todo, cfg["image_size"]), batch_size=batch_size, num_workers=workers, collate_fn=_collate
+    )
     bar = None
     if progress:
         try:
             from tqdm import tqdm
+
             bar = tqdm(total=len(items), initial=len(items) - len(todo), unit="img", file=sys.stderr)
         except ImportError:
             bar = None
@@ -141,9 +154,14 @@ def evaluate(images, out, *, preset: str = "human-2deg", batch_size: int = 8, de
             done_names += [n for n, _ in good]
             responses += list(exc)
             n_new += len(good)
-        np.savez(partial, names=np.array(done_names, dtype=str), responses=np.array(responses),
-                 failed=np.array(failed, dtype=str), failed_reasons=np.array(reasons, dtype=str),
-                 preset=np.array(preset))
+        np.savez(
+            partial,
+            names=np.array(done_names, dtype=str),
+            responses=np.array(responses),
+            failed=np.array(failed, dtype=str),
+            failed_reasons=np.array(reasons, dtype=str),
+            preset=np.array(preset),
+        )
         if bar is not None:
             bar.update(len(batch))
     if bar is not None:
@@ -151,16 +169,24 @@ def evaluate(images, out, *, preset: str = "human-2deg", batch_size: int = 8, de
     rate = n_new / max(time.perf_counter() - t0, 1e-9)
     s = fe.sampler
     n = s.n_cones
-    np.savez(out, names=np.array(done_names, dtype=str),
-             responses=np.array(responses).reshape(len(done_names), n),
-             failed=np.array(failed, dtype=str), failed_reasons=np.array(reasons, dtype=str),
-             preset=np.array(preset), config=np.array(json.dumps(cfg)), positions_deg=s.positions_deg.cpu().numpy(),
-             cone_types=s.cone_types.cpu().numpy(), wavelengths_nm=s.wavelengths_nm.cpu().numpy(),
-             integration_time_s=np.array(s.integration_time_s), rank=np.array(rank), world_size=np.array(world_size))
+    np.savez(
+        out,
+        names=np.array(done_names, dtype=str),
+        responses=np.array(responses).reshape(len(done_names), n),
+        failed=np.array(failed, dtype=str),
+        failed_reasons=np.array(reasons, dtype=str),
+        preset=np.array(preset),
+        config=np.array(json.dumps(cfg)),
+        positions_deg=s.positions_deg.cpu().numpy(),
+        cone_types=s.cone_types.cpu().numpy(),
+        wavelengths_nm=s.wavelengths_nm.cpu().numpy(),
+        integration_time_s=np.array(s.integration_time_s),
+        rank=np.array(rank),
+        world_size=np.array(world_size),
+    )
     if partial.exists():
         partial.unlink()
-    summary = {"processed": len(done_names), "new": n_new, "failed": len(failed), "images_per_s": rate,
-               "out": str(out)}
+    summary = {"processed": len(done_names), "new": n_new, "failed": len(failed), "images_per_s": rate, "out": str(out)}
     log(f"{len(done_names)} images -> {out} ({len(failed)} failed), {rate:.1f} images/s")
     return summary
 
@@ -178,8 +204,15 @@ def main(argv=None) -> int:
     ev.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     try:
-        evaluate(args.images, args.out, preset=args.preset, batch_size=args.batch_size, device=args.device,
-                 workers=args.workers, progress=not args.no_progress)
+        evaluate(
+            args.images,
+            args.out,
+            preset=args.preset,
+            batch_size=args.batch_size,
+            device=args.device,
+            workers=args.workers,
+            progress=not args.no_progress,
+        )
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -19,6 +19,7 @@ stage comes first and stays exact; per-image mean-luminance scaling is linear an
 to round-off (1e-12 in float64); the low-rank path does P forward and 3R inverse FFTs instead of L of
 each.
 """
+
 from __future__ import annotations
 
 import math
@@ -76,8 +77,10 @@ def _config_for(tolerance: float):
     for tol, step, radius in TOLERANCE_TABLE:
         if tolerance >= tol:
             return step, radius
-    raise ValueError(f"tolerance={tolerance:g} is below the smallest measured error ({TOLERANCE_TABLE[-1][0]:g}); "
-                     "build the stages by hand for tighter accuracy")
+    raise ValueError(
+        f"tolerance={tolerance:g} is below the smallest measured error ({TOLERANCE_TABLE[-1][0]:g}); "
+        "build the stages by hand for tighter accuracy"
+    )
 
 
 class FrontEnd(nn.Module):
@@ -95,11 +98,21 @@ class FrontEnd(nn.Module):
         photocurrent stage is set (rates = excitations / integration time), else excitations per frame.
     """
 
-    def __init__(self, display: DisplayToSpectral, optics: WavefrontOptics, sampler: ConeMosaicSampling,
-                 photocurrent: PhotocurrentODE | None = None, *, tolerance: float | None = None):
+    def __init__(
+        self,
+        display: DisplayToSpectral,
+        optics: WavefrontOptics,
+        sampler: ConeMosaicSampling,
+        photocurrent: PhotocurrentODE | None = None,
+        *,
+        tolerance: float | None = None,
+    ):
         super().__init__()
-        for name, obj, cls in (("display", display, DisplayToSpectral), ("optics", optics, WavefrontOptics),
-                               ("sampler", sampler, ConeMosaicSampling)):
+        for name, obj, cls in (
+            ("display", display, DisplayToSpectral),
+            ("optics", optics, WavefrontOptics),
+            ("sampler", sampler, ConeMosaicSampling),
+        ):
             if not isinstance(obj, cls):
                 raise TypeError(f"{name} must be a {cls.__name__}, got {type(obj).__name__}")
         if photocurrent is not None and not isinstance(photocurrent, PhotocurrentODE):
@@ -109,24 +122,32 @@ class FrontEnd(nn.Module):
         ref = grids["display"]
         for name, wl in grids.items():
             if wl.shape != ref.shape or not torch.allclose(wl, ref, rtol=0, atol=1e-9):
-                problems.append(f"wavelengths differ: display has {ref.numel()} samples "
-                                f"[{float(ref[0]):g}..{float(ref[-1]):g}] nm, {name} has {wl.numel()} "
-                                f"[{float(wl[0]):g}..{float(wl[-1]):g}] nm")
+                problems.append(
+                    f"wavelengths differ: display has {ref.numel()} samples "
+                    f"[{float(ref[0]):g}..{float(ref[-1]):g}] nm, {name} has {wl.numel()} "
+                    f"[{float(wl[0]):g}..{float(wl[-1]):g}] nm"
+                )
         if abs(optics.pixel_size_deg - sampler.pixel_size_deg) > 1e-12 * optics.pixel_size_deg:
-            problems.append(f"pixel sizes differ: optics {optics.pixel_size_deg:.6g} deg, sampler "
-                            f"{sampler.pixel_size_deg:.6g} deg")
+            problems.append(
+                f"pixel sizes differ: optics {optics.pixel_size_deg:.6g} deg, sampler {sampler.pixel_size_deg:.6g} deg"
+            )
         if optics.batched_eyes:
             problems.append("optics holds a batch of eyes; the front end takes one eye")
         sizes = {k: v for k, v in (("optics", optics.image_size), ("sampler", sampler.image_size)) if v is not None}
         if len(set(sizes.values())) > 1:
             problems.append(f"image sizes differ: {sizes}")
         negative = bool((display.spd_quanta < 0).any() or (display.ambient_quanta < 0).any())
-        if negative and not display.clip_negative and not (optics.allow_negative_radiance
-                                                           and sampler.allow_negative_irradiance):
-            problems.append(f"display {display.display.name!r} has negative primary spectra, so its radiance can be "
-                            "negative, which the optics or the sampler rejects: build them with "
-                            "allow_negative_radiance=True / allow_negative_irradiance=True (the exact linear "
-                            "spectra), or the display with clip_negative=True")
+        if (
+            negative
+            and not display.clip_negative
+            and not (optics.allow_negative_radiance and sampler.allow_negative_irradiance)
+        ):
+            problems.append(
+                f"display {display.display.name!r} has negative primary spectra, so its radiance can be "
+                "negative, which the optics or the sampler rejects: build them with "
+                "allow_negative_radiance=True / allow_negative_irradiance=True (the exact linear "
+                "spectra), or the display with clip_negative=True"
+            )
         if problems:
             raise ValueError("the stages do not agree: " + "; ".join(problems))
         self.display, self.optics, self.sampler, self.photocurrent = display, optics, sampler, photocurrent
@@ -149,22 +170,40 @@ class FrontEnd(nn.Module):
     def _kernel_spectra(self, dtype, device, h: int, w: int):
         """``rfft2`` of the centred, padded effective kernels ``(3R, P, F1, F2)`` and their sums ``(3R, P)``
         (kept until a stage's state changes)."""
+
         def build():
-            kern = self.effective_kernels(dtype).to(device)                              # (3, R, P, K, K)
+            kern = self.effective_kernels(dtype).to(device)  # (3, R, P, K, K)
             c, r, p, k, _ = kern.shape
             otf = self.optics.kernel_spectrum(kern.reshape(c * r, p, k, k), (h, w))
             return otf, kern.reshape(c * r, p, -1).sum(-1)
-        return self._derived.get("kernels", self._kernel_sources(), build,
-                                 key=(h, w, dtype, device, self.optics.irradiance_factor()))
+
+        return self._derived.get(
+            "kernels", self._kernel_sources(), build, key=(h, w, dtype, device, self.optics.irradiance_factor())
+        )
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def human(cls, *, image_size, field_of_view_deg: float, display=None, wavelengths_nm=None,
-              pupil_diameter_mm: float | None = None, defocus_diopters: float | None = None, zernike_um=None,
-              mean_luminance_cd_m2: float | None = None, mosaic_center_deg=None,
-              integration_time_s: float | None = None, noise: str | None = None, photocurrent=None,
-              seed: int | None = None, tolerance: float | None = None, eccentricity_varying: bool | None = None,
-              qe_rank_tolerance: float | None = None, params: FrontEndDefaults | None = None) -> "FrontEnd":
+    def human(
+        cls,
+        *,
+        image_size,
+        field_of_view_deg: float,
+        display=None,
+        wavelengths_nm=None,
+        pupil_diameter_mm: float | None = None,
+        defocus_diopters: float | None = None,
+        zernike_um=None,
+        mean_luminance_cd_m2: float | None = None,
+        mosaic_center_deg=None,
+        integration_time_s: float | None = None,
+        noise: str | None = None,
+        photocurrent=None,
+        seed: int | None = None,
+        tolerance: float | None = None,
+        eccentricity_varying: bool | None = None,
+        qe_rank_tolerance: float | None = None,
+        params: FrontEndDefaults | None = None,
+    ) -> FrontEnd:
         """A consistent standard human front end in one call.
 
         The pixel size is ``field_of_view_deg / W``; the image is centred on ``mosaic_center_deg`` and the
@@ -203,51 +242,87 @@ class FrontEnd(nn.Module):
             step, radius = _config_for(_checks.check_positive_scalar(tolerance, "tolerance"))
             if wavelengths_nm is None:
                 wavelengths_nm = _grid(lo, hi, step)
-        wl = _grid(lo, hi, params.wavelength_step_nm) if wavelengths_nm is None else _checks.as_tensor(
-            wavelengths_nm, "wavelengths_nm", dtype=torch.float64)
+        wl = (
+            _grid(lo, hi, params.wavelength_step_nm)
+            if wavelengths_nm is None
+            else _checks.as_tensor(wavelengths_nm, "wavelengths_nm", dtype=torch.float64)
+        )
         is_natural = isinstance(display, str) and display == "natural"
         disp = DisplayToSpectral(display, wavelengths_nm=wl, mean_luminance_cd_m2=mean_luminance_cd_m2)
-        optics_kw = dict(wavelengths_nm=wl, pixel_size_deg=pix, defocus_diopters=defocus_diopters,
-                         image_size=(h, w), allow_negative_radiance=is_natural, psf_radius_factor=radius)
+        optics_kw = dict(
+            wavelengths_nm=wl,
+            pixel_size_deg=pix,
+            defocus_diopters=defocus_diopters,
+            image_size=(h, w),
+            allow_negative_radiance=is_natural,
+            psf_radius_factor=radius,
+        )
         if zernike_um is None:
             optics = WavefrontOptics.from_thibos(pupil_diameter_mm, **optics_kw)
         else:
-            optics = WavefrontOptics(zernike_um=zernike_um, measured_pupil_diameter_mm=pupil_diameter_mm,
-                                     pupil_diameter_mm=pupil_diameter_mm, **optics_kw)
+            optics = WavefrontOptics(
+                zernike_um=zernike_um,
+                measured_pupil_diameter_mm=pupil_diameter_mm,
+                pupil_diameter_mm=pupil_diameter_mm,
+                **optics_kw,
+            )
         cx, cy = (float(c) for c in mosaic_center_deg)
         ecc_edge = math.hypot(abs(cx) + (w - 1) * pix / 2, abs(cy) + (h - 1) * pix / 2)
-        probe = ConeMosaic.generate(size_deg=min(0.05, pix * 3), center_deg=(cx + (w - 1) * pix / 2 * 0.98,
-                                                                              cy + (h - 1) * pix / 2 * 0.98),
-                                    seed=seed, relaxation_iterations=0) if ecc_edge > 0 else None
-        margin = pix + (float(probe.aperture_diameter_um.max() / probe.microns_per_degree().min())
-                        if probe is not None and probe.n_cones else 0.0)
+        probe = (
+            ConeMosaic.generate(
+                size_deg=min(0.05, pix * 3),
+                center_deg=(cx + (w - 1) * pix / 2 * 0.98, cy + (h - 1) * pix / 2 * 0.98),
+                seed=seed,
+                relaxation_iterations=0,
+            )
+            if ecc_edge > 0
+            else None
+        )
+        margin = pix + (
+            float(probe.aperture_diameter_um.max() / probe.microns_per_degree().min())
+            if probe is not None and probe.n_cones
+            else 0.0
+        )
         size = ((w - 1) * pix - 2 * margin, (h - 1) * pix - 2 * margin)
         if min(size) <= 0:
             raise ValueError(f"the image ({h}x{w} px over {fov} deg) is too small to hold a cone mosaic")
         mosaic = ConeMosaic.generate(size_deg=size, center_deg=(cx, cy), seed=seed)
-        sampler = ConeMosaicSampling(mosaic, wavelengths_nm=wl, pixel_size_deg=pix,
-                                     integration_time_s=integration_time_s, noise=noise, image_center_deg=(cx, cy),
-                                     image_size=(h, w), allow_negative_irradiance=is_natural,
-                                     eccentricity_varying=eccentricity_varying, qe_rank_tolerance=qe_rank_tolerance)
+        sampler = ConeMosaicSampling(
+            mosaic,
+            wavelengths_nm=wl,
+            pixel_size_deg=pix,
+            integration_time_s=integration_time_s,
+            noise=noise,
+            image_center_deg=(cx, cy),
+            image_size=(h, w),
+            allow_negative_irradiance=is_natural,
+            eccentricity_varying=eccentricity_varying,
+            qe_rank_tolerance=qe_rank_tolerance,
+        )
         pc = None
         if photocurrent is not None:
             fast = tolerance is not None and tolerance >= PHOTOCURRENT_FIXED_STEP_TOLERANCE
-            pc = PhotocurrentODE(params=photocurrent, max_pde_change=None) if fast else PhotocurrentODE(
-                params=photocurrent)
+            pc = (
+                PhotocurrentODE(params=photocurrent, max_pde_change=None)
+                if fast
+                else PhotocurrentODE(params=photocurrent)
+            )
         return cls(disp, optics, sampler, pc, tolerance=tolerance)
 
     # ------------------------------------------------------------------ paths
     def _check_rgb(self, rgb: torch.Tensor):
         _checks.check_tensor(rgb, "rgb")
         if self.image_size is not None and tuple(rgb.shape[-2:]) != tuple(self.image_size):
-            raise ValueError(f"rgb must be {self.image_size[0]}x{self.image_size[1]} pixels (the front end's image "
-                             f"size), got {tuple(rgb.shape[-2:])}")
+            raise ValueError(
+                f"rgb must be {self.image_size[0]}x{self.image_size[1]} pixels (the front end's image "
+                f"size), got {tuple(rgb.shape[-2:])}"
+            )
 
     def effective_kernels(self, dtype=torch.float64) -> torch.Tensor:
         """``K_{c,r,k}`` ``(3, R, P, K, K)`` (module docstring), in photons per integration-free unit."""
         d, o, s = self.display, self.optics, self.sampler
         spec = (s.qe_basis * s.delta_nm)[:, :, None, :] * (o.lens_transmittance() * d.spd_quanta)[None, None]
-        spec = spec * o.irradiance_factor()                                             # (3, R, P, L)
+        spec = spec * o.irradiance_factor()  # (3, R, P, L)
         return torch.einsum("crkl,lij->crkij", spec.to(dtype), o.psf(dtype))
 
     def ambient_term(self, dtype=torch.float64) -> torch.Tensor:
@@ -265,27 +340,29 @@ class FrontEnd(nn.Module):
         """
         self._check_rgb(rgb)
         if not self.display.is_linear:
-            raise ValueError("the low-rank path needs a display linear in its intensities, but this one clips its "
-                             "negative spectra (clip_negative=True): use fe.forward_spectral(rgb), or build the "
-                             "display with clip_negative=False (and the optics/sampler with allow_negative_*=True)")
-        lin = self.display.linear_intensities(rgb)                                       # (B, P, H, W)
+            raise ValueError(
+                "the low-rank path needs a display linear in its intensities, but this one clips its "
+                "negative spectra (clip_negative=True): use fe.forward_spectral(rgb), or build the "
+                "display with clip_negative=False (and the optics/sampler with allow_negative_*=True)"
+            )
+        lin = self.display.linear_intensities(rgb)  # (B, P, H, W)
         scale = self.display.luminance_scale(lin)
         b, p, h, w = lin.shape
         c, r = 3, self.sampler.qe_rank
-        otf, sums = self._kernel_spectra(lin.dtype, lin.device, h, w)                    # (3R, P, F1, F2)
+        otf, sums = self._kernel_spectra(lin.dtype, lin.device, h, w)  # (3R, P, F1, F2)
         hp, wp = self.optics.fft_shape((h, w))
         if self.optics.padding == "mean":
-            mu = lin.mean(dim=(-2, -1), keepdim=True)                                    # (B, P, 1, 1)
+            mu = lin.mean(dim=(-2, -1), keepdim=True)  # (B, P, 1, 1)
             x = lin - mu
         else:
             mu = None
             x = lin
         x = nn.functional.pad(x, (0, wp - w, 0, hp - h))
-        xf = torch.fft.rfft2(x)                                                          # (B, P, F1, F2)
-        spec = xf[:, :1] * otf[None, :, 0]             # Σ_k over the few primaries: fused multiply-adds in place
-        for kk in range(1, p):                         # (2.8x faster than out-of-place; an einsum was 11x slower)
-            spec.addcmul_(xf[:, kk:kk + 1], otf[None, :, kk])
-        y = torch.fft.irfft2(spec, s=(hp, wp))[..., :h, :w]                              # (B, 3R, H, W)
+        xf = torch.fft.rfft2(x)  # (B, P, F1, F2)
+        spec = xf[:, :1] * otf[None, :, 0]  # Σ_k over the few primaries: fused multiply-adds in place
+        for kk in range(1, p):  # (2.8x faster than out-of-place; an einsum was 11x slower)
+            spec.addcmul_(xf[:, kk : kk + 1], otf[None, :, kk])
+        y = torch.fft.irfft2(spec, s=(hp, wp))[..., :h, :w]  # (B, 3R, H, W)
         const = self.ambient_term(lin.dtype).to(lin.device).reshape(1, c * r, 1, 1)
         if mu is not None:
             const = const + torch.einsum("bp,op->bo", mu[..., 0, 0], sums)[..., None, None]
@@ -296,7 +373,9 @@ class FrontEnd(nn.Module):
 
     def excitations(self, rgb: torch.Tensor, *, generator=None) -> torch.Tensor:
         """Low-rank path: ``(B, P, H, W)`` -> ``(B, N)`` (noise as the sampler's setting)."""
-        return self.sampler.add_noise(self.sampler.excitations_from_reduced(self.reduced_images_lowrank(rgb)), generator)
+        return self.sampler.add_noise(
+            self.sampler.excitations_from_reduced(self.reduced_images_lowrank(rgb)), generator
+        )
 
     def forward_spectral(self, rgb: torch.Tensor, *, generator=None) -> torch.Tensor:
         """The plain stage-by-stage path: display -> full spectral optics -> sampling, ``(B, N)``."""
@@ -345,6 +424,6 @@ class FrontEnd(nn.Module):
         from .photocurrent import PhotocurrentLinear
 
         b, t, n = rate.shape
-        flat = rate.transpose(0, 1).reshape(1, t, b * n)                        # every (image, cone) its own cone
+        flat = rate.transpose(0, 1).reshape(1, t, b * n)  # every (image, cone) its own cone
         lin = PhotocurrentLinear(self.photocurrent.params, flat[0, 0].detach().to(torch.float64))
         return lin(flat, dt_s=dt_s).reshape(t, b, n).transpose(0, 1)

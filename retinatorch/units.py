@@ -6,6 +6,7 @@ References:
     ``RGCmodels.Watson.convert.rhoDegsToMMs`` / ``rhoMMsToDegs``).
     Thibos et al. (2002) J. Opt. Soc. Am. A 19, 2329, doi:10.1364/JOSAA.19.002329 (defocus).
 """
+
 from __future__ import annotations
 
 import math
@@ -33,7 +34,7 @@ def deg_to_mm(eccentricity_deg):
     """
     d = _t(eccentricity_deg, "eccentricity_deg")
     a = d.abs()
-    return torch.sign(d) * (0.268 * a + 0.0003427 * a ** 2 - 8.3309e-6 * a ** 3)
+    return torch.sign(d) * (0.268 * a + 0.0003427 * a**2 - 8.3309e-6 * a**3)
 
 
 def mm_to_deg(eccentricity_mm):
@@ -43,7 +44,7 @@ def mm_to_deg(eccentricity_mm):
     """
     r = _t(eccentricity_mm, "eccentricity_mm")
     a = r.abs()
-    return torch.sign(r) * (3.556 * a + 0.05993 * a ** 2 - 0.007358 * a ** 3 + 0.0003027 * a ** 4)
+    return torch.sign(r) * (3.556 * a + 0.05993 * a**2 - 0.007358 * a**3 + 0.0003027 * a**4)
 
 
 def defocus_diopters_to_um(diopters, pupil_diameter_mm):
@@ -53,13 +54,19 @@ def defocus_diopters_to_um(diopters, pupil_diameter_mm):
 
     with :math:`p` the pupil diameter in mm (ISETBio ``wvfDefocusDioptersToMicrons``).
     """
-    p = _checks.check_positive_scalar(pupil_diameter_mm, "pupil_diameter_mm") if not isinstance(
-        pupil_diameter_mm, torch.Tensor) else pupil_diameter_mm
-    return _t(diopters, "diopters") * p ** 2 / (16 * math.sqrt(3))
+    p = (
+        _checks.check_positive_scalar(pupil_diameter_mm, "pupil_diameter_mm")
+        if not isinstance(pupil_diameter_mm, torch.Tensor)
+        else pupil_diameter_mm
+    )
+    return _t(diopters, "diopters") * p**2 / (16 * math.sqrt(3))
 
 
 def defocus_um_to_diopters(microns, pupil_diameter_mm):
     r"""Inverse of :func:`defocus_diopters_to_um`: :math:`D = 16\sqrt{3}\,c_4/p^2`."""
-    p = _checks.check_positive_scalar(pupil_diameter_mm, "pupil_diameter_mm") if not isinstance(
-        pupil_diameter_mm, torch.Tensor) else pupil_diameter_mm
-    return _t(microns, "microns") * 16 * math.sqrt(3) / p ** 2
+    p = (
+        _checks.check_positive_scalar(pupil_diameter_mm, "pupil_diameter_mm")
+        if not isinstance(pupil_diameter_mm, torch.Tensor)
+        else pupil_diameter_mm
+    )
+    return _t(microns, "microns") * 16 * math.sqrt(3) / p**2

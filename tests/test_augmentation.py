@@ -85,17 +85,22 @@ class TestRandomEye:
         assert o.pupil_diameter_mm == 4.0 and o.measured_pupil_diameter_mm == 4.5
         psf = o.psf_for(params["zernike_um"], defocus_diopters=params["defocus_diopters"], pupil_diameter_mm=pupils)
         for b in range(3):
-            fine = rt.wavefront_psf(params["zernike_um"][b], wavelengths_nm=WL3, measured_pupil_diameter_mm=4.5,
-                                    pupil_diameter_mm=float(pupils[b]), num_samples=o.num_fine_samples,
-                                    sample_spacing_arcmin=o.fine_spacing_arcmin,
-                                    defocus_diopters=float(params["defocus_diopters"][b]))
+            fine = rt.wavefront_psf(
+                params["zernike_um"][b],
+                wavelengths_nm=WL3,
+                measured_pupil_diameter_mm=4.5,
+                pupil_diameter_mm=float(pupils[b]),
+                num_samples=o.num_fine_samples,
+                sample_spacing_arcmin=o.fine_spacing_arcmin,
+                defocus_diopters=float(params["defocus_diopters"][b]),
+            )
             k, s = o.psf_size_px, o.oversampling
             ref = fine.reshape(WL3.numel(), k, s, k, s).sum(dim=(-3, -1))
             torch.testing.assert_close(psf[b], ref, rtol=1e-9, atol=1e-15)
         x = torch.full((3, WL3.numel(), 24, 24), 1e15, dtype=torch.float64)
         y = aug(x, params=params)
         f = 17.1883 / pupils
-        expected = (torch.pi / (1 + 4 * f ** 2))[:, None] * rt.lens_transmittance(WL3)[None] * 1e15
+        expected = (torch.pi / (1 + 4 * f**2))[:, None] * rt.lens_transmittance(WL3)[None] * 1e15
         torch.testing.assert_close(y[:, :, 5, 5], expected, rtol=1e-9, atol=0)
         # the smallest pupil's diffraction sets the support: wider than a layer built at the largest pupil
         fixed = RandomEye(wavelengths_nm=WL3, pixel_size_deg=2 / 60, pupil_diameter_mm=4.5, pupil_range_mm=(4.0, 4.0))
@@ -108,7 +113,8 @@ class TestRandomEye:
             RandomEye(wavelengths_nm=WL, pixel_size_deg=2 / 60, pupil_range_mm=(0.0, 2.0))
         with pytest.raises(ValueError, match="pupil_diameter_mm must be <="):
             rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=2 / 60).psf_for(
-                torch.zeros(1, 15, dtype=torch.float64), pupil_diameter_mm=3.5)
+                torch.zeros(1, 15, dtype=torch.float64), pupil_diameter_mm=3.5
+            )
 
 
 class TestRandomDisplay:
@@ -120,7 +126,7 @@ class TestRandomDisplay:
         out, p = aug(rgb, generator=torch.Generator().manual_seed(0), return_params=True)
         for i in range(4):
             name = aug.displays[int(p["display_index"][i])]
-            torch.testing.assert_close(out[i:i + 1], rt.DisplayToSpectral(name, wavelengths_nm=WL)(rgb[i:i + 1]))
+            torch.testing.assert_close(out[i : i + 1], rt.DisplayToSpectral(name, wavelengths_nm=WL)(rgb[i : i + 1]))
         assert "LCD-Samsung-RGBW" not in RandomDisplay(wavelengths_nm=WL).displays
         with pytest.raises(ValueError, match="primaries"):
             RandomDisplay(wavelengths_nm=WL, displays=["LCD-Samsung-RGBW"])
@@ -204,7 +210,7 @@ class TestDevices:
         dev_eye = cpu_eye if device.type == "cpu" else copy.deepcopy(cpu_eye).to(device)
         out, p = dev_eye(x.to(device), generator=torch.Generator(device=device).manual_seed(0), return_params=True)
         assert out.device.type == device.type and on_device(p, device)
-        assert bool((p["pupil_diameter_mm"] < 3.0).all())          # the stopped-down path is exercised
+        assert bool((p["pupil_diameter_mm"] < 3.0).all())  # the stopped-down path is exercised
         # float64 FFTs on another backend differ by round-off only (~1e-15 of the peak)
         ref = cpu_eye(x, params=to_cpu(p))
         torch.testing.assert_close(out.cpu(), ref, rtol=1e-10, atol=1e-10 * float(ref.abs().max()))
@@ -228,30 +234,34 @@ class TestDevices:
         assert out.device.type == device.type and on_device(p, device)
         assert aug.luminance_weights.device.type == device.type
         # a dot product over 3 wavelengths on another backend: float64 round-off
-        torch.testing.assert_close(out.cpu(), RandomLuminance(wavelengths_nm=WL3)(x, params=to_cpu(p)),
-                                   rtol=1e-12, atol=0)
+        torch.testing.assert_close(
+            out.cpu(), RandomLuminance(wavelengths_nm=WL3)(x, params=to_cpu(p)), rtol=1e-12, atol=0
+        )
         # float32 input: luminance computed in the input's dtype; the scaled mean luminance is the target
         y = aug(x.to(device, torch.float32), params=to_cpu(p))
         assert y.dtype == torch.float32
         lum = rt.luminance_cd_m2(y.double().cpu(), WL3).mean(dim=(-2, -1))
-        torch.testing.assert_close(lum, p["mean_luminance_cd_m2"].cpu(), rtol=1e-5, atol=0)   # float32 round-off
+        torch.testing.assert_close(lum, p["mean_luminance_cd_m2"].cpu(), rtol=1e-5, atol=0)  # float32 round-off
 
     def test_random_fixation(self, sampler3, device):
         em = rt.FixationalEyeMovements(stabilization_s=0.05)
         cpu_aug = RandomFixation(sampler3, max_offset_deg=0.02, eye_movements=em, sample_time_s=0.002)
         aug = RandomFixation(sampler3, max_offset_deg=0.02, eye_movements=em, sample_time_s=0.002)
         aug = aug.to(device)
-        vid = torch.rand(2, 3, WL3.numel(), 24, 24, dtype=torch.float64,
-                         generator=torch.Generator().manual_seed(2)) * 1e15
+        vid = (
+            torch.rand(2, 3, WL3.numel(), 24, 24, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+            * 1e15
+        )
         out, p = aug(vid.to(device), generator=torch.Generator(device=device).manual_seed(0), return_params=True)
         assert out.device.type == device.type and on_device(p, device) and p["path_deg"].shape == (2, 3, 2)
         # bilinear sampling on another backend: float64 round-off
         torch.testing.assert_close(out.cpu(), cpu_aug(vid, params=to_cpu(p)), rtol=1e-10, atol=0)
-        still, q = aug(vid[:, 0].to(device), generator=torch.Generator(device=device).manual_seed(0),
-                       return_params=True)
+        still, q = aug(
+            vid[:, 0].to(device), generator=torch.Generator(device=device).manual_seed(0), return_params=True
+        )
         assert still.device.type == device.type and on_device(q, device)
         torch.testing.assert_close(still.cpu(), cpu_aug(vid[:, 0], params=to_cpu(q)), rtol=1e-10, atol=0)
-        aug.to("cpu")                                            # the sampler fixture is shared
+        aug.to("cpu")  # the sampler fixture is shared
 
     def test_eye_movement_paths(self, device):
         em = rt.FixationalEyeMovements(stabilization_s=0.05)
@@ -267,8 +277,11 @@ class TestGeneratorDevice:
         g = torch.Generator()
         assert check(None, torch.device("cuda"), "RandomEye") is None
         assert check(g, torch.device("cpu"), "RandomEye") is g
-        with pytest.raises(ValueError, match=r"generator is on cpu but RandomEye is on cuda(:0)?: pass "
-                                             r"torch.Generator\(device='cuda'\)"):
+        with pytest.raises(
+            ValueError,
+            match=r"generator is on cpu but RandomEye is on cuda(:0)?: pass "
+            r"torch.Generator\(device='cuda'\)",
+        ):
             check(g, torch.device("cuda:0"), "RandomEye")
         with pytest.raises(TypeError, match="generator must be a torch.Generator"):
             check(0, torch.device("cpu"), "RandomEye")
@@ -276,8 +289,12 @@ class TestGeneratorDevice:
     def test_every_augmentation_checks_its_generator(self, eye3, sampler3, monkeypatch):
         # a layer that reports another device (as one moved to a GPU would) refuses a CPU generator before
         # drawing anything, and refuses an input on another device
-        layers = [eye3, RandomDisplay(wavelengths_nm=WL3, displays=["natural"]), RandomLuminance(wavelengths_nm=WL3),
-                  RandomFixation(sampler3)]
+        layers = [
+            eye3,
+            RandomDisplay(wavelengths_nm=WL3, displays=["natural"]),
+            RandomLuminance(wavelengths_nm=WL3),
+            RandomFixation(sampler3),
+        ]
         for layer in layers:
             monkeypatch.setattr(layer, "_device", lambda: torch.device("cuda"))
             name = type(layer).__name__
@@ -304,8 +321,9 @@ class TestPublicInterfaces:
         x = rad3(3)
         p = eye.generate_parameters(3, torch.Generator().manual_seed(4))
         o = eye.optics
-        psf = o.psf_for(p["zernike_um"], defocus_diopters=p["defocus_diopters"],
-                        pupil_diameter_mm=p["pupil_diameter_mm"])
+        psf = o.psf_for(
+            p["zernike_um"], defocus_diopters=p["defocus_diopters"], pupil_diameter_mm=p["pupil_diameter_mm"]
+        )
         ref = o.apply_psf(x, psf, pupil_diameter_mm=p["pupil_diameter_mm"])
         # the same public calls, so the same numbers (float64 round-off from the PSF's dtype cast at most)
         torch.testing.assert_close(eye.apply(x, p), ref, rtol=1e-14, atol=0)
@@ -331,20 +349,31 @@ class TestPublicInterfaces:
                     continue
                 v = node.value
                 own = (isinstance(v, ast.Name) and v.id in ("self", "cls")) or (
-                    isinstance(v, ast.Call) and isinstance(v.func, ast.Name) and v.func.id == "super")
+                    isinstance(v, ast.Call) and isinstance(v.func, ast.Name) and v.func.id == "super"
+                )
                 if not own:
                     bad.append(f"line {node.lineno}: {ast.unparse(node)}")
-            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)
-                    and node.func.id in ("getattr", "hasattr") and len(node.args) > 1
-                    and isinstance(node.args[1], ast.Constant) and str(node.args[1].value).startswith("_")):
+            if (
+                isinstance(node, ast.Call)
+                and isinstance(node.func, ast.Name)
+                and node.func.id in ("getattr", "hasattr")
+                and len(node.args) > 1
+                and isinstance(node.args[1], ast.Constant)
+                and str(node.args[1].value).startswith("_")
+            ):
                 bad.append(f"line {node.lineno}: {ast.unparse(node)}")
         assert not bad, "\n".join(bad)
 
     def test_the_ast_check_catches_the_old_code(self):
         # the check above fails on the pattern issue #13 reported (a guard that it can fail at all)
         tree = ast.parse("def apply(self, x):\n    o = self.optics\n    o._check_input(x)\n")
-        hits = [n for n in ast.walk(tree) if isinstance(n, ast.Attribute) and n.attr == "_check_input"
-                and not (isinstance(n.value, ast.Name) and n.value.id in ("self", "cls"))]
+        hits = [
+            n
+            for n in ast.walk(tree)
+            if isinstance(n, ast.Attribute)
+            and n.attr == "_check_input"
+            and not (isinstance(n.value, ast.Name) and n.value.id in ("self", "cls"))
+        ]
         assert len(hits) == 1
 
 
@@ -356,7 +385,7 @@ class TestRandomLuminanceState:
         twin = RandomLuminance(wavelengths_nm=WL3 + 10.0)
         a.load_state_dict(twin.state_dict())
         assert torch.equal(a.luminance_weights, twin.luminance_weights)
-        assert torch.equal(wl, WL3)                      # the layer holds its own copy of the caller's grid
+        assert torch.equal(wl, WL3)  # the layer holds its own copy of the caller's grid
         b = RandomLuminance(wavelengths_nm=WL3)
         b.load_state_dict({"wavelengths_nm": WL3 + 10.0})
         assert torch.equal(b.luminance_weights, rt.colorimetry.luminance_weights(WL3 + 10.0))
@@ -372,14 +401,18 @@ class TestFixationNoise:
         b = aug(x, generator=torch.Generator().manual_seed(11))
         c = aug(x, params=p, generator=torch.Generator().manual_seed(11))
         d = aug(x, params=p, generator=torch.Generator().manual_seed(12))
-        assert torch.equal(a, b) and torch.equal(a, c)             # noise included
-        assert not torch.equal(a, d)                               # the noise does follow the generator
-        assert torch.equal(a, a.round())                           # Poisson counts
+        assert torch.equal(a, b) and torch.equal(a, c)  # noise included
+        assert not torch.equal(a, d)  # the noise does follow the generator
+        assert torch.equal(a, a.round())  # Poisson counts
 
 
 class TestDefaults:
-    LAYERS = ((RandomEye, RandomEyeDefaults), (RandomDisplay, RandomDisplayDefaults),
-              (RandomLuminance, RandomLuminanceDefaults), (RandomFixation, RandomFixationDefaults))
+    LAYERS = (
+        (RandomEye, RandomEyeDefaults),
+        (RandomDisplay, RandomDisplayDefaults),
+        (RandomLuminance, RandomLuminanceDefaults),
+        (RandomFixation, RandomFixationDefaults),
+    )
 
     @pytest.mark.parametrize("layer, defaults", LAYERS)
     def test_signature_holds_no_literal_default(self, layer, defaults):
@@ -398,8 +431,9 @@ class TestDefaults:
         fixed = RandomLuminance(RandomLuminanceDefaults(log10_range_cd_m2=(2.0, 2.0)), wavelengths_nm=WL3)
         # 10^2 cd/m² exactly up to float64 round-off of the dot product and the mean
         torch.testing.assert_close(lum(fixed(x, generator=g())), torch.full((3,), 100.0, dtype=torch.float64))
-        over = RandomLuminance(RandomLuminanceDefaults(log10_range_cd_m2=(2.0, 2.0)), wavelengths_nm=WL3,
-                               log10_range_cd_m2=(1.0, 1.0))
+        over = RandomLuminance(
+            RandomLuminanceDefaults(log10_range_cd_m2=(2.0, 2.0)), wavelengths_nm=WL3, log10_range_cd_m2=(1.0, 1.0)
+        )
         torch.testing.assert_close(lum(over(x, generator=g())), torch.full((3,), 10.0, dtype=torch.float64))
         assert over.params.log10_range_cd_m2 == (1.0, 1.0)
         assert torch.equal(RandomLuminance(RandomLuminanceDefaults(p=0.0), wavelengths_nm=WL3)(x), x)
@@ -409,18 +443,22 @@ class TestDefaults:
             RandomLuminanceDefaults().p = 0.5
 
     def test_random_eye(self, eye3):
-        d = RandomEyeDefaults(coefficient_clip_sd=1.0, defocus_range_diopters=(0.25, 0.25),
-                              optics=rt.optics.WavefrontOpticsDefaults(padding="zero"))
+        d = RandomEyeDefaults(
+            coefficient_clip_sd=1.0,
+            defocus_range_diopters=(0.25, 0.25),
+            optics=rt.optics.WavefrontOpticsDefaults(padding="zero"),
+        )
         tight = RandomEye(d, wavelengths_nm=WL3, pixel_size_deg=2 / 60)
         sd = rt.datasets.zernike.thibos_covariance(3.0).diagonal().sqrt()
-        torch.testing.assert_close(tight.clip_hi - tight.mean_um, sd)            # mean + 1 s.d., to round-off
+        torch.testing.assert_close(tight.clip_hi - tight.mean_um, sd)  # mean + 1 s.d., to round-off
         p = tight.generate_parameters(4, torch.Generator().manual_seed(0))
         assert torch.equal(p["defocus_diopters"], torch.full((4,), 0.25, dtype=torch.float64))
         # the optics defaults travel to the WavefrontOptics
         assert tight.optics.padding == "zero" and eye3.optics.padding == "mean"
         # explicit keywords (the layer's and the optics') win over the dataclasses
-        over = RandomEye(d, wavelengths_nm=WL3, pixel_size_deg=2 / 60, defocus_range_diopters=(0.0, 0.0), p=0.0,
-                         padding="mean")
+        over = RandomEye(
+            d, wavelengths_nm=WL3, pixel_size_deg=2 / 60, defocus_range_diopters=(0.0, 0.0), p=0.0, padding="mean"
+        )
         assert over.defocus_range == (0.0, 0.0) and over.p == 0.0 and over.params.coefficient_clip_sd == 1.0
         assert over.optics.padding == "mean"
         with pytest.raises(TypeError, match="params must be a RandomEyeDefaults"):
@@ -429,10 +467,12 @@ class TestDefaults:
     def test_random_display(self):
         aug = RandomDisplay(RandomDisplayDefaults(displays=("LCD-Apple",)), wavelengths_nm=WL3)
         assert aug.displays == ["LCD-Apple"]
-        assert RandomDisplay(RandomDisplayDefaults(displays=("LCD-Apple",)), wavelengths_nm=WL3,
-                             displays=["OLED-Sony"]).displays == ["OLED-Sony"]
-        scaled = RandomDisplay(RandomDisplayDefaults(displays=("LCD-Apple",), mean_luminance_cd_m2=50.0),
-                               wavelengths_nm=WL3)
+        assert RandomDisplay(
+            RandomDisplayDefaults(displays=("LCD-Apple",)), wavelengths_nm=WL3, displays=["OLED-Sony"]
+        ).displays == ["OLED-Sony"]
+        scaled = RandomDisplay(
+            RandomDisplayDefaults(displays=("LCD-Apple",), mean_luminance_cd_m2=50.0), wavelengths_nm=WL3
+        )
         y = rt.luminance_cd_m2(scaled(torch.rand(2, 3, 4, 4, dtype=torch.float64)), WL3)
         # the display scales its own luminance on its grid: equal to round-off
         torch.testing.assert_close(y.mean(dim=(-2, -1)), torch.full((2,), 50.0, dtype=torch.float64))

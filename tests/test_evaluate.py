@@ -11,6 +11,7 @@ from retinatorch.evaluate import evaluate
 @pytest.fixture
 def folder(tmp_path):
     from PIL import Image
+
     d = tmp_path / "imgs"
     d.mkdir()
     rng = np.random.default_rng(0)
@@ -25,7 +26,7 @@ def test_folder_with_corrupt_image(folder, tmp_path):
     logs = []
     summary = evaluate(folder, out, preset="human-1deg", batch_size=2, progress=False, log=logs.append)
     assert summary["processed"] == 5 and summary["failed"] == 1 and summary["images_per_s"] > 0
-    assert any("broken.png" in m for m in logs)                      # a clear message names the file
+    assert any("broken.png" in m for m in logs)  # a clear message names the file
     with np.load(out) as z:
         assert z["responses"].shape == (5, z["positions_deg"].shape[0])
         assert list(z["names"]) == [f"img{i}.png" for i in range(5)] and list(z["failed"]) == ["broken.png"]
@@ -39,10 +40,17 @@ def test_resume_after_interruption(folder, tmp_path):
     with np.load(out) as z:
         full = {k: z[k] for k in ("names", "responses")}
     # an interrupted run leaves the first two results in the partial file: the rerun does only the rest
-    np.savez(tmp_path / "again.partial.npz", names=full["names"][:2], responses=full["responses"][:2],
-             failed=np.array([], dtype=str), failed_reasons=np.array([], dtype=str), preset=np.array("human-1deg"))
-    summary = evaluate(folder, tmp_path / "again.npz", preset="human-1deg", batch_size=2, progress=False,
-                       log=lambda m: None)
+    np.savez(
+        tmp_path / "again.partial.npz",
+        names=full["names"][:2],
+        responses=full["responses"][:2],
+        failed=np.array([], dtype=str),
+        failed_reasons=np.array([], dtype=str),
+        preset=np.array("human-1deg"),
+    )
+    summary = evaluate(
+        folder, tmp_path / "again.npz", preset="human-1deg", batch_size=2, progress=False, log=lambda m: None
+    )
     assert summary["new"] == 3 and summary["processed"] == 5
     with np.load(tmp_path / "again.npz") as z:
         np.testing.assert_allclose(z["responses"], full["responses"], rtol=1e-6)
@@ -61,13 +69,34 @@ def test_npy_stack_and_bad_arguments(tmp_path):
 
 def test_cli(folder, tmp_path):
     out = tmp_path / "cli.npz"
-    r = subprocess.run([sys.executable, "-m", "retinatorch", "evaluate", "--images", str(folder), "--out", str(out),
-                        "--preset", "human-1deg", "--batch-size", "4", "--no-progress"],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "retinatorch",
+            "evaluate",
+            "--images",
+            str(folder),
+            "--out",
+            str(out),
+            "--preset",
+            "human-1deg",
+            "--batch-size",
+            "4",
+            "--no-progress",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     assert "5 images" in r.stdout and "broken.png" in r.stdout and out.exists()
-    bad = subprocess.run([sys.executable, "-m", "retinatorch", "evaluate", "--images", str(tmp_path / "nope"),
-                          "--out", str(out)], capture_output=True, text=True, timeout=300)
+    bad = subprocess.run(
+        [sys.executable, "-m", "retinatorch", "evaluate", "--images", str(tmp_path / "nope"), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert bad.returncode == 2 and "error:" in bad.stderr
 
 

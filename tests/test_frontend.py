@@ -17,10 +17,15 @@ class TestLowRankPath:
         a, b = fe(rgb), fe.forward_spectral(rgb)
         assert float(((a - b).abs() / b.abs()).max()) < 1e-10
 
-    @pytest.mark.parametrize("kw", [dict(display="LCD-Apple", mean_luminance_cd_m2=50.0),
-                                    dict(display="LCD-Samsung-RGBW"),
-                                    dict(mosaic_center_deg=(3.0, 1.0), defocus_diopters=1.0),
-                                    dict(pupil_diameter_mm=6.0, eccentricity_varying=False)])
+    @pytest.mark.parametrize(
+        "kw",
+        [
+            dict(display="LCD-Apple", mean_luminance_cd_m2=50.0),
+            dict(display="LCD-Samsung-RGBW"),
+            dict(mosaic_center_deg=(3.0, 1.0), defocus_diopters=1.0),
+            dict(pupil_diameter_mm=6.0, eccentricity_varying=False),
+        ],
+    )
     def test_equals_spectral_path_configurations(self, kw):
         fe = rt.FrontEnd.human(image_size=40, field_of_view_deg=0.6, **kw)
         p = fe.display.n_primaries
@@ -33,17 +38,26 @@ class TestLowRankPath:
         # with the reference optics) or making a parameter learnable must bypass them: the low-rank path then
         # still equals the spectral path of the new configuration
         fe = rt.FrontEnd.human(image_size=40, field_of_view_deg=0.6)
-        assert len(fe._derived) > 0                                     # kernels made at construction
+        assert len(fe._derived) > 0  # kernels made at construction
         rgb = torch.rand(2, 3, 40, 40, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
         before = fe(rgb)
-        fe.optics = rt.WavefrontOptics(wavelengths_nm=fe.display.wavelengths_nm, pixel_size_deg=0.6 / 40,
-                                       defocus_diopters=1.5, image_size=(40, 40), allow_negative_radiance=True)
+        fe.optics = rt.WavefrontOptics(
+            wavelengths_nm=fe.display.wavelengths_nm,
+            pixel_size_deg=0.6 / 40,
+            defocus_diopters=1.5,
+            image_size=(40, 40),
+            allow_negative_radiance=True,
+        )
         a, b = fe(rgb), fe.forward_spectral(rgb)
         assert float(((a - b).abs() / b.abs()).max()) < 1e-10
         assert float(((a - before).abs() / before.abs()).max()) > 1e-3
         learn = rt.FrontEnd.human(image_size=40, field_of_view_deg=0.6)
-        learn.optics = rt.WavefrontOptics(wavelengths_nm=fe.display.wavelengths_nm, pixel_size_deg=0.6 / 40,
-                                          learnable=("defocus_diopters",), allow_negative_radiance=True)
+        learn.optics = rt.WavefrontOptics(
+            wavelengths_nm=fe.display.wavelengths_nm,
+            pixel_size_deg=0.6 / 40,
+            learnable=("defocus_diopters",),
+            allow_negative_radiance=True,
+        )
         with torch.no_grad():
             learn.optics.defocus_diopters.fill_(0.3)
             a, b = learn(rgb), learn.forward_spectral(rgb)
@@ -71,7 +85,7 @@ class TestLowRankPath:
         rgb = torch.rand(4, 3, 48, 48, dtype=torch.float64)
         out = fe(rgb)
         for i in range(4):
-            torch.testing.assert_close(out[i:i + 1], fe(rgb[i:i + 1]), rtol=1e-12, atol=0)
+            torch.testing.assert_close(out[i : i + 1], fe(rgb[i : i + 1]), rtol=1e-12, atol=0)
         big = fe(torch.rand(64, 3, 48, 48, dtype=torch.float64))
         assert big.shape == (64, fe.sampler.n_cones) and torch.isfinite(big).all()
 
@@ -82,17 +96,20 @@ class TestLowRankPath:
 
 
 class TestExtremes:
-    @pytest.mark.parametrize("kw,rgb_value", [
-        (dict(), 0.0),                                                          # black
-        (dict(display="LCD-Apple", mean_luminance_cd_m2=1e5), 1.0),            # white at 1e5 cd/m²
-        (dict(pupil_diameter_mm=1.0, zernike_um=torch.zeros(15)), 0.5),
-        (dict(pupil_diameter_mm=7.5), 0.5),                                  # largest Thibos pupil
-        (dict(pupil_diameter_mm=8.0, zernike_um=torch.zeros(15)), 0.5),
-        (dict(defocus_diopters=10.0), 0.5),
-        (dict(defocus_diopters=-10.0), 0.5),
-        (dict(mosaic_center_deg=(20.0, 0.0)), 0.5),
-        (dict(mosaic_center_deg=(40.0, 0.0)), 0.5),
-    ])
+    @pytest.mark.parametrize(
+        "kw,rgb_value",
+        [
+            (dict(), 0.0),  # black
+            (dict(display="LCD-Apple", mean_luminance_cd_m2=1e5), 1.0),  # white at 1e5 cd/m²
+            (dict(pupil_diameter_mm=1.0, zernike_um=torch.zeros(15)), 0.5),
+            (dict(pupil_diameter_mm=7.5), 0.5),  # largest Thibos pupil
+            (dict(pupil_diameter_mm=8.0, zernike_um=torch.zeros(15)), 0.5),
+            (dict(defocus_diopters=10.0), 0.5),
+            (dict(defocus_diopters=-10.0), 0.5),
+            (dict(mosaic_center_deg=(20.0, 0.0)), 0.5),
+            (dict(mosaic_center_deg=(40.0, 0.0)), 0.5),
+        ],
+    )
     def test_finite_outputs_and_gradients(self, kw, rgb_value):
         fe = rt.FrontEnd.human(image_size=32, field_of_view_deg=1.0, **kw)
         for dtype in (torch.float64, torch.float32):
@@ -113,7 +130,7 @@ class TestVideoAndNoise:
         video[:, 10:] = 0.9
         cur = fe(video, dt_s=1e-3)
         assert cur.shape == (1, 20, fe.sampler.n_cones)
-        assert float(cur[:, 15].mean()) > float(cur[:, 5].mean())       # brighter -> less dark current
+        assert float(cur[:, 15].mean()) > float(cur[:, 5].mean())  # brighter -> less dark current
         with pytest.raises(ValueError, match="dt_s is required"):
             fe(video)
 
@@ -171,7 +188,7 @@ class TestPhotocurrentChoice:
         # within the tolerance (fraction of the dark current)
         fe = rt.FrontEnd.human(image_size=24, field_of_view_deg=0.3, photocurrent="foveal", tolerance=5e-3)
         video = torch.full((1, 60, 3, 24, 24), 0.5, dtype=torch.float64)
-        video[:, 20:40] = 0.5 * 1.05 ** (1 / 2.4)      # ~5% luminance step through the sRGB decoding
+        video[:, 20:40] = 0.5 * 1.05 ** (1 / 2.4)  # ~5% luminance step through the sRGB decoding
         rate = fe(video.reshape(60, 3, 24, 24)).reshape(1, 60, -1) / fe.sampler.integration_time_s
         assert fe.photocurrent_path(rate) == "linear"
         ode = fe.photocurrent(rate, dt_s=1e-3)
@@ -181,7 +198,7 @@ class TestPhotocurrentChoice:
         video[:, 20:40] = 1.0
         rate = fe(video.reshape(60, 3, 24, 24)).reshape(1, 60, -1) / fe.sampler.integration_time_s
         assert fe.photocurrent_path(rate) == "ode"
-        assert fe.photocurrent.max_pde_change is None       # tolerance >= 2e-3: one fixed step per ms
+        assert fe.photocurrent.max_pde_change is None  # tolerance >= 2e-3: one fixed step per ms
 
 
 def _rel(a, b):
@@ -194,8 +211,12 @@ class TestDerivedState:
     def test_load_state_dict_from_a_differently_built_twin(self):
         # before the fix the kernels, keyed on the stages' id(), kept the old optics after a load
         a = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5)
-        b = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5, defocus_diopters=0.75,
-                              zernike_um=rt.sample_thibos_zernike(1, 3.0, torch.Generator().manual_seed(2))[0])
+        b = rt.FrontEnd.human(
+            image_size=32,
+            field_of_view_deg=0.5,
+            defocus_diopters=0.75,
+            zernike_um=rt.sample_thibos_zernike(1, 3.0, torch.Generator().manual_seed(2))[0],
+        )
         rgb = torch.rand(2, 3, 32, 32, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
         before = a(rgb)
         a.load_state_dict(b.state_dict())
@@ -217,8 +238,12 @@ class TestDerivedState:
         fe = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5, display="LCD-Apple")
         rgb = torch.rand(1, 3, 32, 32, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
         before = fe(rgb)
-        for edit in (lambda: fe.optics.defocus_diopters.fill_(0.5), lambda: fe.optics.lens_density.mul_(1.5),
-                     lambda: fe.display.spd_quanta.mul_(2.0), lambda: fe.display.gamma.pow_(1.2)):
+        for edit in (
+            lambda: fe.optics.defocus_diopters.fill_(0.5),
+            lambda: fe.optics.lens_density.mul_(1.5),
+            lambda: fe.display.spd_quanta.mul_(2.0),
+            lambda: fe.display.gamma.pow_(1.2),
+        ):
             with torch.no_grad():
                 edit()
             assert _rel(fe(rgb), fe.forward_spectral(rgb)) < 1e-10
@@ -254,7 +279,7 @@ class TestDerivedState:
         with pytest.raises(ValueError, match="rgb must lie in"):
             fe(bad)
         with rt.input_checks(False):
-            assert fe(bad).shape == (1, fe.sampler.n_cones)             # no data-dependent check, no sync
+            assert fe(bad).shape == (1, fe.sampler.n_cones)  # no data-dependent check, no sync
         with pytest.raises(ValueError, match="rgb must lie in"):
             fe(bad)
 
@@ -272,8 +297,11 @@ class TestExactOrRefused:
         assert torch.isfinite(fe2.forward_spectral(rgb)).all()
         # clipping a display whose spectra are non-negative is the identity: the low-rank path stays exact
         lcd = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5, display="LCD-Apple")
-        lcd_clip = rt.FrontEnd(rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=lcd.display.wavelengths_nm,
-                                                    clip_negative=True), lcd.optics, lcd.sampler)
+        lcd_clip = rt.FrontEnd(
+            rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=lcd.display.wavelengths_nm, clip_negative=True),
+            lcd.optics,
+            lcd.sampler,
+        )
         assert _rel(lcd_clip(rgb), lcd_clip.forward_spectral(rgb)) < 1e-10
 
     def test_negative_display_needs_negative_aware_stages(self):
@@ -292,15 +320,28 @@ class TestPropertyLowRankEqualsSpectral:
     from hypothesis import HealthCheck, given, settings, strategies as st
 
     @settings(max_examples=12, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
-    @given(display=st.sampled_from(["natural", "LCD-Apple", "OLED-Sony", "CRT-Dell", "LCD-Samsung-RGBW"]),
-           pupil=st.sampled_from([2.0, 3.0, 4.5]), defocus=st.floats(-1.0, 1.0),
-           dtype=st.sampled_from([torch.float64, torch.float32]),
-           center=st.tuples(st.floats(-8.0, 8.0), st.floats(-8.0, 8.0)),
-           mean_lum=st.one_of(st.none(), st.floats(1.0, 500.0)), varying=st.booleans(), seed=st.integers(0, 99))
+    @given(
+        display=st.sampled_from(["natural", "LCD-Apple", "OLED-Sony", "CRT-Dell", "LCD-Samsung-RGBW"]),
+        pupil=st.sampled_from([2.0, 3.0, 4.5]),
+        defocus=st.floats(-1.0, 1.0),
+        dtype=st.sampled_from([torch.float64, torch.float32]),
+        center=st.tuples(st.floats(-8.0, 8.0), st.floats(-8.0, 8.0)),
+        mean_lum=st.one_of(st.none(), st.floats(1.0, 500.0)),
+        varying=st.booleans(),
+        seed=st.integers(0, 99),
+    )
     def test_equal(self, display, pupil, defocus, dtype, center, mean_lum, varying, seed):
-        fe = rt.FrontEnd.human(image_size=24, field_of_view_deg=0.4, display=display, pupil_diameter_mm=pupil,
-                               defocus_diopters=defocus, mosaic_center_deg=center, mean_luminance_cd_m2=mean_lum,
-                               eccentricity_varying=varying, seed=seed).to(dtype)
+        fe = rt.FrontEnd.human(
+            image_size=24,
+            field_of_view_deg=0.4,
+            display=display,
+            pupil_diameter_mm=pupil,
+            defocus_diopters=defocus,
+            mosaic_center_deg=center,
+            mean_luminance_cd_m2=mean_lum,
+            eccentricity_varying=varying,
+            seed=seed,
+        ).to(dtype)
         rgb = torch.rand(2, fe.display.n_primaries, 24, 24, dtype=dtype, generator=torch.Generator().manual_seed(seed))
         a, b = fe(rgb), fe.forward_spectral(rgb)
         # the two paths sum the same terms in another order: float64 round-off, or float32 round-off

@@ -1,4 +1,5 @@
 """A few steps of ``examples/06_train_through_front_end.py`` (issue: loss decreases, gradients finite)."""
+
 import importlib.util
 from pathlib import Path
 

@@ -1,4 +1,5 @@
 """Cited loaders over the tables shipped in ``data/`` and the CIE tables of colour-science."""
+
 from . import cie, displays, pigments, surfaces, zernike
 from ._io import data_dir, read_table
 

@@ -4,6 +4,7 @@ Tables are CSV with a header of ``# key: value`` lines (units, source, citation,
 read on each call (no module-level cache): loaders are cheap and callers keep what they need in
 buffers.
 """
+
 from __future__ import annotations
 
 import csv
@@ -22,7 +23,8 @@ def data_dir() -> Path:
             return candidate
     raise FileNotFoundError(
         f"retinatorch data tables not found next to the package ({_PKG.parent / 'data'}) or inside it "
-        f"({_PKG / '_data'}); reinstall retinatorch")
+        f"({_PKG / '_data'}); reinstall retinatorch"
+    )
 
 
 @dataclass(frozen=True)

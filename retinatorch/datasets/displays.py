@@ -4,6 +4,7 @@ References:
     Farrell, Catrysse & Wandell (2012) Appl. Opt. 51(4), A80, doi:10.1364/AO.51.000A80 (ISET
     display model); ISETBio ``displayCreate``.
 """
+
 from __future__ import annotations
 
 from ._io import data_dir, read_table

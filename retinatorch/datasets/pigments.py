@@ -8,6 +8,7 @@ References:
     Bone, Landrum & Cains (1992) Vision Res. 32, 105, doi:10.1016/0042-6989(92)90118-3 (macular).
     Stockman & Sharpe (2000) Vision Res. 40, 1711, doi:10.1016/S0042-6989(00)00021-3 (absorbance).
 """
+
 from __future__ import annotations
 
 import torch
@@ -43,6 +44,5 @@ def cone_absorbance(wavelengths_nm) -> torch.Tensor:
     Interpolation is linear in log10 absorbance (ISETBio uses a spline onto 1 nm then linear; the
     table is at 1 nm, so both agree on integer grids).
     """
-    log10 = _on_grid(read_table("pigments/cone_log10_absorbance_stockman2000.csv"), ["L", "M", "S"],
-                     wavelengths_nm)
-    return 10.0 ** log10
+    log10 = _on_grid(read_table("pigments/cone_log10_absorbance_stockman2000.csv"), ["L", "M", "S"], wavelengths_nm)
+    return 10.0**log10

@@ -1,4 +1,5 @@
 """Natural-surface reflectance basis (ISETBio ``reflectanceBasis.mat``), ``data/surfaces``."""
+
 from __future__ import annotations
 
 import torch
@@ -13,5 +14,9 @@ def natural_reflectance_basis(wavelengths_nm, n_basis: int = 3) -> torch.Tensor:
         raise ValueError(f"n_basis must be in 1..8, got {n_basis}")
     t = read_table("surfaces/reflectance_basis_natural.csv")
     cols = [f"basis{i + 1}" for i in range(int(n_basis))]
-    return resample_spectra(torch.as_tensor(t.matrix(cols)), torch.as_tensor(t["wavelength_nm"]),
-                            torch.as_tensor(wavelengths_nm, dtype=torch.float64), dim=0)
+    return resample_spectra(
+        torch.as_tensor(t.matrix(cols)),
+        torch.as_tensor(t["wavelength_nm"]),
+        torch.as_tensor(wavelengths_nm, dtype=torch.float64),
+        dim=0,
+    )

@@ -10,6 +10,7 @@ References:
     Jaeken & Artal (2012) Invest. Ophthalmol. Vis. Sci. 53, 3405, doi:10.1167/iovs.11-8993.
     Polans, Jaeken, McNabb, Artal & Izatt (2015) Optica 2, 124, doi:10.1364/OPTICA.2.000124.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -59,8 +60,10 @@ def thibos_subjects(measured_pupil_diameter_mm: float = 3.0, eye: str = "right")
 def jaeken_artal() -> dict:
     """``zcoeffs_um (130, 2, 81, 15)`` [subject, eye (right, left), ecc −40..40°, j 0..14] and the eccentricities."""
     z = load_npz("zernike/jaeken_artal2012.npz")
-    return {"zcoeffs_um": torch.as_tensor(z["zcoeffs_um"]),
-            "horizontal_ecc_deg": torch.as_tensor(z["horizontal_ecc_deg"].astype(np.float64))}
+    return {
+        "zcoeffs_um": torch.as_tensor(z["zcoeffs_um"]),
+        "horizontal_ecc_deg": torch.as_tensor(z["horizontal_ecc_deg"].astype(np.float64)),
+    }
 
 
 def polans() -> dict:
@@ -69,6 +72,8 @@ def polans() -> dict:
     data = z["data"]
     coeffs = np.zeros(data.shape[:2] + (21,))
     coeffs[..., 3:] = data[..., 2:]
-    return {"zcoeffs_um": torch.as_tensor(coeffs),
-            "vertical_ecc_deg": torch.as_tensor(data[..., 0]),
-            "horizontal_ecc_deg": torch.as_tensor(data[..., 1])}
+    return {
+        "zcoeffs_um": torch.as_tensor(coeffs),
+        "vertical_ecc_deg": torch.as_tensor(data[..., 0]),
+        "horizontal_ecc_deg": torch.as_tensor(data[..., 1]),
+    }

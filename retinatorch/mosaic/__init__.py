@@ -1,14 +1,30 @@
 """Cone mosaics: density, generation, photopigment, sampling, fixational eye movements."""
+
 from .density import cone_density_per_deg2, cone_density_per_mm2, hex_spacing, visual_field_to_retinal_angle
 from .lattice import L_CONE, M_CONE, S_CONE, ConeMosaic, ConeMosaicDefaults
 
-__all__ = ["cone_density_per_deg2", "cone_density_per_mm2", "hex_spacing", "visual_field_to_retinal_angle",
-           "L_CONE", "M_CONE", "S_CONE", "ConeMosaic", "ConeMosaicDefaults"]
+__all__ = [
+    "cone_density_per_deg2",
+    "cone_density_per_mm2",
+    "hex_spacing",
+    "visual_field_to_retinal_angle",
+    "L_CONE",
+    "M_CONE",
+    "S_CONE",
+    "ConeMosaic",
+    "ConeMosaicDefaults",
+]
 from .pigment import ConePigmentDefaults, macular_density, outer_segment_length_um, quantal_efficiency
 from .sampling import ConeMosaicSampling, ConeMosaicSamplingDefaults
 
-__all__ += ["ConePigmentDefaults", "macular_density", "outer_segment_length_um", "quantal_efficiency",
-            "ConeMosaicSampling", "ConeMosaicSamplingDefaults"]
+__all__ += [
+    "ConePigmentDefaults",
+    "macular_density",
+    "outer_segment_length_um",
+    "quantal_efficiency",
+    "ConeMosaicSampling",
+    "ConeMosaicSamplingDefaults",
+]
 from .eye_movements import FixationalEyeMovements, FixationalEyeMovementsDefaults
 
 __all__ += ["FixationalEyeMovements", "FixationalEyeMovementsDefaults"]

@@ -19,6 +19,7 @@ References:
     497, doi:10.1002/cne.902920402.
     Watson (2014) J. Vis. 14(7):15, doi:10.1167/14.7.15.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -27,8 +28,13 @@ import torch
 from .. import _checks
 from ..datasets._io import read_table
 
-__all__ = ["cone_density_per_mm2", "cone_density_per_deg2", "visual_field_to_retinal_angle", "mm_per_deg",
-           "hex_spacing"]
+__all__ = [
+    "cone_density_per_mm2",
+    "cone_density_per_deg2",
+    "visual_field_to_retinal_angle",
+    "mm_per_deg",
+    "hex_spacing",
+]
 
 _MERIDIANS_RIGHT = (("temporal", 0.0), ("superior", 90.0), ("nasal", 180.0), ("inferior", 270.0))
 _MERIDIANS_LEFT = (("nasal", 0.0), ("superior", 90.0), ("temporal", 180.0), ("inferior", 270.0))
@@ -45,13 +51,13 @@ def _curcio():
 
 def _deg_to_mm_np(d):
     a = np.abs(d)
-    return 0.268 * a + 0.0003427 * a ** 2 - 8.3309e-6 * a ** 3
+    return 0.268 * a + 0.0003427 * a**2 - 8.3309e-6 * a**3
 
 
 def mm_per_deg(eccentricity_deg):
     """Radial magnification dr_mm/dr_deg of the Watson (2014) map at an eccentricity (mm/deg)."""
     a = np.abs(np.asarray(eccentricity_deg, dtype=np.float64))
-    return 0.268 + 2 * 0.0003427 * a - 3 * 8.3309e-6 * a ** 2
+    return 0.268 + 2 * 0.0003427 * a - 3 * 8.3309e-6 * a**2
 
 
 def _density_np(ecc_deg, angle_deg, eye):
@@ -60,9 +66,11 @@ def _density_np(ecc_deg, angle_deg, eye):
     meridians = _MERIDIANS_RIGHT if eye == "right" else _MERIDIANS_LEFT
     max_mm = min(float(table[name][0].max()) for name, _ in meridians)
     if np.any(ecc_mm > max_mm + 1e-12):
-        raise ValueError(f"eccentricity_deg must be <= {float(_mm_to_deg_np(max_mm)):.1f} deg (the Curcio table ends "
-                         f"at {max_mm:g} mm on one meridian), got {float(np.max(ecc_deg)):.3g}")
-    values = np.stack([np.interp(ecc_mm, *table[name]) for name, _ in meridians])   # (4, ...)
+        raise ValueError(
+            f"eccentricity_deg must be <= {float(_mm_to_deg_np(max_mm)):.1f} deg (the Curcio table ends "
+            f"at {max_mm:g} mm on one meridian), got {float(np.max(ecc_deg)):.3g}"
+        )
+    values = np.stack([np.interp(ecc_mm, *table[name]) for name, _ in meridians])  # (4, ...)
     a = np.mod(angle_deg, 360.0)
     k = np.floor(a / 90.0).astype(int) % 4
     t = (a - 90.0 * np.floor(a / 90.0)) / 90.0
@@ -73,7 +81,7 @@ def _density_np(ecc_deg, angle_deg, eye):
 
 def _mm_to_deg_np(r):
     a = np.abs(r)
-    return 3.556 * a + 0.05993 * a ** 2 - 0.007358 * a ** 3 + 0.0003027 * a ** 4
+    return 3.556 * a + 0.05993 * a**2 - 0.007358 * a**3 + 0.0003027 * a**4
 
 
 def cone_density_per_mm2(eccentricity_deg, angle_deg=0.0, eye: str = "right") -> torch.Tensor:

@@ -24,6 +24,7 @@ References:
     Martinez-Conde et al. (2009) Nat. Rev. Neurosci. 10, 333 (microsaccade statistics).
     Cherici, Kuang, Poletti & Rucci (2012) J. Vis. 12(6):31, doi:10.1167/12.6.31.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -110,32 +111,53 @@ class FixationalEyeMovements:
 
     __slots__ = ("params",)
 
-    def __init__(self, params: FixationalEyeMovementsDefaults | None = None, *, control_gamma: float | None = None,
-                 control_noise_sd: float | None = None, position_noise_sd: float | None = None,
-                 feedback_gain: float | None = None, feedback_steepness: float | None = None,
-                 feedback_delay_s: tuple | None = None, arcmin_per_unit: float | None = None,
-                 stabilization_s: float | None = None, microsaccades: bool | None = None,
-                 microsaccade_mean_interval_s: float | None = None, microsaccade_interval_shape: float | None = None,
-                 microsaccade_mean_amplitude_arcmin: float | None = None,
-                 microsaccade_amplitude_shape: float | None = None, microsaccade_speed_deg_s: float | None = None,
-                 microsaccade_speed_sd_deg_s: float | None = None, microsaccade_min_duration_s: float | None = None,
-                 microsaccade_direction_jitter_deg: float | None = None, step_s: float | None = None):
+    def __init__(
+        self,
+        params: FixationalEyeMovementsDefaults | None = None,
+        *,
+        control_gamma: float | None = None,
+        control_noise_sd: float | None = None,
+        position_noise_sd: float | None = None,
+        feedback_gain: float | None = None,
+        feedback_steepness: float | None = None,
+        feedback_delay_s: tuple | None = None,
+        arcmin_per_unit: float | None = None,
+        stabilization_s: float | None = None,
+        microsaccades: bool | None = None,
+        microsaccade_mean_interval_s: float | None = None,
+        microsaccade_interval_shape: float | None = None,
+        microsaccade_mean_amplitude_arcmin: float | None = None,
+        microsaccade_amplitude_shape: float | None = None,
+        microsaccade_speed_deg_s: float | None = None,
+        microsaccade_speed_sd_deg_s: float | None = None,
+        microsaccade_min_duration_s: float | None = None,
+        microsaccade_direction_jitter_deg: float | None = None,
+        step_s: float | None = None,
+    ):
         if params is None:
             params = FixationalEyeMovementsDefaults()
         if not isinstance(params, FixationalEyeMovementsDefaults):
             raise TypeError(f"params must be a FixationalEyeMovementsDefaults or None, got {type(params).__name__}")
-        given = dict(control_gamma=control_gamma, control_noise_sd=control_noise_sd,
-                     position_noise_sd=position_noise_sd, feedback_gain=feedback_gain,
-                     feedback_steepness=feedback_steepness, feedback_delay_s=feedback_delay_s,
-                     arcmin_per_unit=arcmin_per_unit, stabilization_s=stabilization_s, microsaccades=microsaccades,
-                     microsaccade_mean_interval_s=microsaccade_mean_interval_s,
-                     microsaccade_interval_shape=microsaccade_interval_shape,
-                     microsaccade_mean_amplitude_arcmin=microsaccade_mean_amplitude_arcmin,
-                     microsaccade_amplitude_shape=microsaccade_amplitude_shape,
-                     microsaccade_speed_deg_s=microsaccade_speed_deg_s,
-                     microsaccade_speed_sd_deg_s=microsaccade_speed_sd_deg_s,
-                     microsaccade_min_duration_s=microsaccade_min_duration_s,
-                     microsaccade_direction_jitter_deg=microsaccade_direction_jitter_deg, step_s=step_s)
+        given = dict(
+            control_gamma=control_gamma,
+            control_noise_sd=control_noise_sd,
+            position_noise_sd=position_noise_sd,
+            feedback_gain=feedback_gain,
+            feedback_steepness=feedback_steepness,
+            feedback_delay_s=feedback_delay_s,
+            arcmin_per_unit=arcmin_per_unit,
+            stabilization_s=stabilization_s,
+            microsaccades=microsaccades,
+            microsaccade_mean_interval_s=microsaccade_mean_interval_s,
+            microsaccade_interval_shape=microsaccade_interval_shape,
+            microsaccade_mean_amplitude_arcmin=microsaccade_mean_amplitude_arcmin,
+            microsaccade_amplitude_shape=microsaccade_amplitude_shape,
+            microsaccade_speed_deg_s=microsaccade_speed_deg_s,
+            microsaccade_speed_sd_deg_s=microsaccade_speed_sd_deg_s,
+            microsaccade_min_duration_s=microsaccade_min_duration_s,
+            microsaccade_direction_jitter_deg=microsaccade_direction_jitter_deg,
+            step_s=step_s,
+        )
         params = dataclasses.replace(params, **{k: v for k, v in given.items() if v is not None})
         if len(tuple(params.feedback_delay_s)) != 2:
             raise ValueError(f"feedback_delay_s must be (horizontal, vertical) seconds, got {params.feedback_delay_s}")
@@ -154,11 +176,19 @@ class FixationalEyeMovements:
     def __repr__(self):
         return f"FixationalEyeMovements({self.params!r})"
 
-    def __reduce__(self):                    # pickling and copying rebuild from params (no attribute setting)
+    def __reduce__(self):  # pickling and copying rebuild from params (no attribute setting)
         return (FixationalEyeMovements, (self.params,))
 
-    def sample(self, batch_size: int, *, duration_s: float, sample_time_s: float | None = None,
-               generator: torch.Generator | None = None, dtype=torch.float64, device=None) -> torch.Tensor:
+    def sample(
+        self,
+        batch_size: int,
+        *,
+        duration_s: float,
+        sample_time_s: float | None = None,
+        generator: torch.Generator | None = None,
+        dtype=torch.float64,
+        device=None,
+    ) -> torch.Tensor:
         """Paths ``(B, T, 2)`` in degrees (x, y), T = round(duration / sample_time), starting at (0, 0).
 
         The model runs at ``step_s`` (1 ms); with ``sample_time_s`` > ``step_s`` each output sample is the mean
@@ -187,8 +217,9 @@ class FixationalEyeMovements:
         sample_time_s = _checks.check_positive_scalar(sample_time_s, "sample_time_s")
         per = sample_time_s / self.step_s
         if abs(per - round(per)) > 1e-6 or round(per) < 1:
-            raise ValueError(f"sample_time_s must be a whole number of {self.step_s * 1e3:g} ms steps, "
-                             f"got {sample_time_s}")
+            raise ValueError(
+                f"sample_time_s must be a whole number of {self.step_s * 1e3:g} ms steps, got {sample_time_s}"
+            )
         per = int(round(per))
         t_out = int(round(duration_s / sample_time_s))
         n_keep = t_out * per
@@ -224,7 +255,7 @@ class FixationalEyeMovements:
                 step = step + ms_step * moving[:, None]
                 ms_left = (ms_left - 1).clamp(min=0)
             x[t + 1] = x[t] + step
-        path = x[n_stab + 1:n_stab + 1 + n_keep].permute(1, 0, 2)            # (B, n_keep, 2) model units
+        path = x[n_stab + 1 : n_stab + 1 + n_keep].permute(1, 0, 2)  # (B, n_keep, 2) model units
         path = path.reshape(b, t_out, per, 2).mean(2)
         path = path - path[:, :1]
         return path * (self.arcmin_per_unit / 60.0)
@@ -239,7 +270,8 @@ class FixationalEyeMovements:
         shape = self.microsaccade_amplitude_shape
         amp_arcmin = _gamma(shape, n, g, dtype, device) * (self.microsaccade_mean_amplitude_arcmin / shape)
         speed = self.microsaccade_speed_deg_s + self.microsaccade_speed_sd_deg_s * torch.randn(
-            n, generator=g, dtype=dtype, device=device)
+            n, generator=g, dtype=dtype, device=device
+        )
         dur_s = (amp_arcmin / 60.0) / speed.clamp(min=1.0)
         steps = torch.clamp((dur_s / self.step_s).round(), min=round(self.microsaccade_min_duration_s / self.step_s))
         return amp_arcmin / self.arcmin_per_unit, steps
@@ -265,7 +297,7 @@ def _gamma(shape: float, n: int, g, dtype, device) -> torch.Tensor:
         z = torch.randn(n, generator=g, dtype=dtype, device=device)
         u = torch.rand(n, generator=g, dtype=dtype, device=device)
         v = (1 + c * z) ** 3
-        ok = (v > 0) & (torch.log(u.clamp(min=1e-300)) < 0.5 * z ** 2 + d - d * v + d * torch.log(v.clamp(min=1e-300)))
+        ok = (v > 0) & (torch.log(u.clamp(min=1e-300)) < 0.5 * z**2 + d - d * v + d * torch.log(v.clamp(min=1e-300)))
         take = ok & ~filled
         out[take] = (d * v)[take]
         filled |= take
@@ -273,8 +305,10 @@ def _gamma(shape: float, n: int, g, dtype, device) -> torch.Tensor:
 
 
 def _field_property(name: str) -> property:
-    return property(lambda self: getattr(self.params, name),
-                    doc=f"``params.{name}`` (:class:`FixationalEyeMovementsDefaults`), read-only.")
+    return property(
+        lambda self: getattr(self.params, name),
+        doc=f"``params.{name}`` (:class:`FixationalEyeMovementsDefaults`), read-only.",
+    )
 
 
 for _name in _FIELDS:
@@ -295,6 +329,8 @@ def _resolve_device(generator, device) -> torch.device:
         return generator.device if generator is not None else torch.device("cpu")
     device = torch.device(device)
     if generator is not None and not _same_device(generator.device, device):
-        raise ValueError(f"generator is on {generator.device} but device is {device}: pass "
-                         f"torch.Generator(device={str(device)!r}) or device={str(generator.device)!r}")
+        raise ValueError(
+            f"generator is on {generator.device} but device is {device}: pass "
+            f"torch.Generator(device={str(device)!r}) or device={str(generator.device)!r}"
+        )
     return device

@@ -25,6 +25,7 @@ References:
     in MATLAB, SIAM Rev. 46, 329, doi:10.1137/S0036144503429121 (distmesh); Cottaris et al. (2019)
     A computational-observer model of spatial contrast sensitivity, J. Vis. 19(4):8, doi:10.1167/19.4.8.
 """
+
 from __future__ import annotations
 
 import math
@@ -51,7 +52,7 @@ class ConeMosaicDefaults:
     lms_density: tuple = (0.6, 0.3, 0.1)
     tritanopic_radius_deg: float = 0.15
     seed: int = 0
-    relaxation_iterations: int | None = None   # None: 20, fewer (down to 8) above 100k cones
+    relaxation_iterations: int | None = None  # None: 20, fewer (down to 8) above 100k cones
     aperture_to_spacing: float = 0.79
     s_exclusion_factor: float = 1.4
     max_cones: int = 2_000_000
@@ -60,7 +61,7 @@ class ConeMosaicDefaults:
 DEFAULTS = ConeMosaicDefaults()
 
 
-_R2 = 1.32471795724474602596   # plastic number: R2 sequence α = (1/g, 1/g²)
+_R2 = 1.32471795724474602596  # plastic number: R2 sequence α = (1/g, 1/g²)
 
 
 def _hex_lattice(x0, x1, y0, y1, s, offset):
@@ -71,7 +72,7 @@ def _hex_lattice(x0, x1, y0, y1, s, offset):
     rows, cols = np.meshgrid(np.arange(ys.size), np.arange(xs.size), indexing="ij")
     X = xs[None, :] + (rows % 2) * (s / 2)
     Y = np.broadcast_to(ys[:, None], X.shape)
-    threshold = np.mod(rows / _R2 + cols / _R2 ** 2 + offset, 1.0)
+    threshold = np.mod(rows / _R2 + cols / _R2**2 + offset, 1.0)
     return np.stack([X.ravel(), Y.ravel()], 1), threshold.ravel()
 
 
@@ -143,11 +144,19 @@ class ConeMosaic:
 
     # ------------------------------------------------------------------ generation
     @classmethod
-    def generate(cls, *, size_deg, center_deg=DEFAULTS.center_deg, eye: str = DEFAULTS.eye,
-                 lms_density=DEFAULTS.lms_density, tritanopic_radius_deg: float = DEFAULTS.tritanopic_radius_deg,
-                 seed: int = DEFAULTS.seed, relaxation_iterations: int = DEFAULTS.relaxation_iterations,
-                 aperture_to_spacing: float = DEFAULTS.aperture_to_spacing,
-                 max_cones: int = DEFAULTS.max_cones) -> "ConeMosaic":
+    def generate(
+        cls,
+        *,
+        size_deg,
+        center_deg=DEFAULTS.center_deg,
+        eye: str = DEFAULTS.eye,
+        lms_density=DEFAULTS.lms_density,
+        tritanopic_radius_deg: float = DEFAULTS.tritanopic_radius_deg,
+        seed: int = DEFAULTS.seed,
+        relaxation_iterations: int = DEFAULTS.relaxation_iterations,
+        aperture_to_spacing: float = DEFAULTS.aperture_to_spacing,
+        max_cones: int = DEFAULTS.max_cones,
+    ) -> ConeMosaic:
         """Generate a mosaic (module docstring). Deterministic for a ``seed``.
 
         Args:
@@ -206,11 +215,19 @@ class ConeMosaic:
         types = cls._assign_types(pos, spacing(pos), lms, tritanopic_radius_deg, rng)
         ecc = np.hypot(pos[:, 0], pos[:, 1])
         spacing_um = spacing(pos) * mm_per_deg(ecc) * 1e3
-        return cls(positions_deg=torch.as_tensor(pos), cone_types=torch.as_tensor(types, dtype=torch.int64),
-                   aperture_diameter_um=torch.as_tensor(aperture_to_spacing * spacing_um),
-                   spacing_um=torch.as_tensor(spacing_um), eccentricity_deg=torch.as_tensor(ecc),
-                   size_deg=(w, h), center_deg=(cx, cy), eye=eye, seed=int(seed), lms_density=tuple(lms.tolist()),
-                   tritanopic_radius_deg=float(tritanopic_radius_deg))
+        return cls(
+            positions_deg=torch.as_tensor(pos),
+            cone_types=torch.as_tensor(types, dtype=torch.int64),
+            aperture_diameter_um=torch.as_tensor(aperture_to_spacing * spacing_um),
+            spacing_um=torch.as_tensor(spacing_um),
+            eccentricity_deg=torch.as_tensor(ecc),
+            size_deg=(w, h),
+            center_deg=(cx, cy),
+            eye=eye,
+            seed=int(seed),
+            lms_density=tuple(lms.tolist()),
+            tritanopic_radius_deg=float(tritanopic_radius_deg),
+        )
 
     @staticmethod
     def _assign_types(pos, s, lms, tritanopic_radius_deg, rng, exclusion=DEFAULTS.s_exclusion_factor):
@@ -240,7 +257,7 @@ class ConeMosaic:
         candidates = np.nonzero(eligible & ~beaten)[0]
         if candidates.size >= n_s:
             chosen = rng.choice(candidates, size=n_s, replace=False)
-        else:   # a sparse region: fill the rest at random among eligible cones
+        else:  # a sparse region: fill the rest at random among eligible cones
             rest = np.setdiff1d(np.nonzero(eligible)[0], candidates)
             extra = rng.choice(rest, size=min(n_s - candidates.size, rest.size), replace=False)
             chosen = np.concatenate([candidates, extra])
@@ -250,26 +267,42 @@ class ConeMosaic:
     # ------------------------------------------------------------------ I/O
     def save(self, path) -> None:
         """Write the mosaic to a ``.npz`` file (tensors and metadata)."""
-        meta = {f.name: getattr(self, f.name) for f in fields(self) if not isinstance(getattr(self, f.name), torch.Tensor)}
-        tensors = {f.name: getattr(self, f.name).numpy() for f in fields(self)
-                   if isinstance(getattr(self, f.name), torch.Tensor)}
-        np.savez_compressed(Path(path), **tensors, size_deg=np.asarray(meta["size_deg"]),
-                            center_deg=np.asarray(meta["center_deg"]), eye=np.asarray(meta["eye"]),
-                            seed=np.asarray(meta["seed"]), lms_density=np.asarray(meta["lms_density"]),
-                            tritanopic_radius_deg=np.asarray(meta["tritanopic_radius_deg"]))
+        meta = {
+            f.name: getattr(self, f.name) for f in fields(self) if not isinstance(getattr(self, f.name), torch.Tensor)
+        }
+        tensors = {
+            f.name: getattr(self, f.name).numpy()
+            for f in fields(self)
+            if isinstance(getattr(self, f.name), torch.Tensor)
+        }
+        np.savez_compressed(
+            Path(path),
+            **tensors,
+            size_deg=np.asarray(meta["size_deg"]),
+            center_deg=np.asarray(meta["center_deg"]),
+            eye=np.asarray(meta["eye"]),
+            seed=np.asarray(meta["seed"]),
+            lms_density=np.asarray(meta["lms_density"]),
+            tritanopic_radius_deg=np.asarray(meta["tritanopic_radius_deg"]),
+        )
 
     @classmethod
-    def load(cls, path) -> "ConeMosaic":
+    def load(cls, path) -> ConeMosaic:
         """Read a mosaic written by :meth:`save`."""
         with np.load(Path(path), allow_pickle=False) as z:
-            return cls(positions_deg=torch.as_tensor(z["positions_deg"]),
-                       cone_types=torch.as_tensor(z["cone_types"]),
-                       aperture_diameter_um=torch.as_tensor(z["aperture_diameter_um"]),
-                       spacing_um=torch.as_tensor(z["spacing_um"]),
-                       eccentricity_deg=torch.as_tensor(z["eccentricity_deg"]),
-                       size_deg=tuple(z["size_deg"].tolist()), center_deg=tuple(z["center_deg"].tolist()),
-                       eye=str(z["eye"]), seed=int(z["seed"]), lms_density=tuple(z["lms_density"].tolist()),
-                       tritanopic_radius_deg=float(z["tritanopic_radius_deg"]))
+            return cls(
+                positions_deg=torch.as_tensor(z["positions_deg"]),
+                cone_types=torch.as_tensor(z["cone_types"]),
+                aperture_diameter_um=torch.as_tensor(z["aperture_diameter_um"]),
+                spacing_um=torch.as_tensor(z["spacing_um"]),
+                eccentricity_deg=torch.as_tensor(z["eccentricity_deg"]),
+                size_deg=tuple(z["size_deg"].tolist()),
+                center_deg=tuple(z["center_deg"].tolist()),
+                eye=str(z["eye"]),
+                seed=int(z["seed"]),
+                lms_density=tuple(z["lms_density"].tolist()),
+                tritanopic_radius_deg=float(z["tritanopic_radius_deg"]),
+            )
 
     # ------------------------------------------------------------------ views
     def microns_per_degree(self) -> torch.Tensor:
@@ -286,8 +319,9 @@ class ConeMosaic:
 
         v = values if isinstance(values, torch.Tensor) else torch.as_tensor(values)
         if v.shape[-1] != self.n_cones:
-            raise ValueError(f"values must have {self.n_cones} entries (one per cone) on the last axis, got "
-                             f"shape {tuple(v.shape)}")
+            raise ValueError(
+                f"values must have {self.n_cones} entries (one per cone) on the last axis, got shape {tuple(v.shape)}"
+            )
         if v.ndim == 1:
             v = v[None, None]
         elif v.ndim == 2:

@@ -16,6 +16,7 @@ References:
     Banks, Sekuler & Anderson (1991) J. Opt. Soc. Am. A 8, 1775, doi:10.1364/JOSAA.8.001775.
     Putnam & Bland (2014) J. Biomed. Opt. 19, 096018 (macular pigment vs eccentricity).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -54,11 +55,18 @@ def macular_density(eccentricity_deg, defaults: ConePigmentDefaults = PIGMENT) -
     """Macular pigment peak optical density at an eccentricity: 0.35·3.6028/(e² + 3.6028)."""
     e = torch.as_tensor(eccentricity_deg, dtype=torch.float64)
     k = defaults.macular_lorentzian_deg2
-    return defaults.macular_peak_density * k / (e ** 2 + k)
+    return defaults.macular_peak_density * k / (e**2 + k)
 
 
-def quantal_efficiency(wavelengths_nm, cone_types, eccentricity_deg, *, vary_outer_segment: bool = True,
-                       vary_macular: bool = True, defaults: ConePigmentDefaults = PIGMENT) -> torch.Tensor:
+def quantal_efficiency(
+    wavelengths_nm,
+    cone_types,
+    eccentricity_deg,
+    *,
+    vary_outer_segment: bool = True,
+    vary_macular: bool = True,
+    defaults: ConePigmentDefaults = PIGMENT,
+) -> torch.Tensor:
     """Per-cone quantal efficiency ``(N, L)`` (float64) at the corneal side of the macular pigment.
 
     Args:
@@ -71,7 +79,7 @@ def quantal_efficiency(wavelengths_nm, cone_types, eccentricity_deg, *, vary_out
     wl = torch.as_tensor(wavelengths_nm, dtype=torch.float64)
     types = torch.as_tensor(cone_types, dtype=torch.long)
     ecc = torch.as_tensor(eccentricity_deg, dtype=torch.float64)
-    absorb = cone_absorbance(wl).T                                           # (3, L)
+    absorb = cone_absorbance(wl).T  # (3, L)
     od = torch.tensor(defaults.peak_optical_density, dtype=torch.float64)[types]
     if vary_outer_segment:
         od = od * outer_segment_length_um(ecc, defaults) / defaults.os_length_um[0]

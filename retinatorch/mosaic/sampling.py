@@ -33,6 +33,7 @@ straight-through); ``"gaussian"`` is the differentiable surrogate :math:`\mu + \
 References:
     ISETBio ``cMosaic.compute``; Cottaris et al. (2019) doi:10.1167/19.4.8.
 """
+
 from __future__ import annotations
 
 import math
@@ -48,7 +49,7 @@ from .._cache import DerivedCache
 from ..spectral import wavelength_weights_nm
 from .density import mm_per_deg
 from .lattice import ConeMosaic
-from .pigment import PIGMENT, quantal_efficiency
+from .pigment import quantal_efficiency
 
 __all__ = ["ConeMosaicSampling", "ConeMosaicSamplingDefaults"]
 
@@ -76,8 +77,11 @@ NOISE = ("none", "poisson", "gaussian")
 
 def _aperture_points(diam_deg: np.ndarray, pixel_deg: float, aperture: str, params=DEFAULTS):
     """Sunflower points per cone: offsets (P, 2) deg, owner (P,), weights (P,) summing to 1 per cone."""
-    n_pts = np.clip(np.ceil(params.samples_per_pixel_area * (diam_deg / pixel_deg) ** 2),
-                    params.min_aperture_samples, params.max_aperture_samples).astype(np.int64)
+    n_pts = np.clip(
+        np.ceil(params.samples_per_pixel_area * (diam_deg / pixel_deg) ** 2),
+        params.min_aperture_samples,
+        params.max_aperture_samples,
+    ).astype(np.int64)
     owner = np.repeat(np.arange(diam_deg.size), n_pts)
     start = np.concatenate([[0], np.cumsum(n_pts)[:-1]])
     k = np.arange(owner.size) - start[owner]
@@ -86,9 +90,9 @@ def _aperture_points(diam_deg: np.ndarray, pixel_deg: float, aperture: str, para
     theta = k * _GOLDEN_ANGLE
     radius = 0.5 * diam_deg[owner]
     if aperture == "pillbox":
-        r = radius * np.sqrt(u)                      # uniform over the disk
+        r = radius * np.sqrt(u)  # uniform over the disk
         w = 1.0 / m
-    else:                                            # Gaussian σ = d/4 (pillbox's second moment), to 3σ
+    else:  # Gaussian σ = d/4 (pillbox's second moment), to 3σ
         sigma = 0.5 * radius
         r = 3 * sigma * np.sqrt(u)
         w = np.exp(-0.5 * (r / sigma) ** 2)
@@ -130,24 +134,39 @@ class ConeMosaicSampling(nn.Module):
         integration time.
     """
 
-    def __init__(self, mosaic: ConeMosaic, params: ConeMosaicSamplingDefaults | None = None, *, wavelengths_nm,
-                 pixel_size_deg: float, integration_time_s: float | None = None, noise: str | None = None,
-                 image_center_deg=None, eccentricity_varying: bool | None = None,
-                 vary_aperture: bool | None = None, vary_outer_segment: bool | None = None,
-                 vary_macular: bool | None = None, aperture: str | None = None, image_size=None,
-                 qe_rank_tolerance: float | None = None, allow_negative_irradiance: bool | None = None):
+    def __init__(
+        self,
+        mosaic: ConeMosaic,
+        params: ConeMosaicSamplingDefaults | None = None,
+        *,
+        wavelengths_nm,
+        pixel_size_deg: float,
+        integration_time_s: float | None = None,
+        noise: str | None = None,
+        image_center_deg=None,
+        eccentricity_varying: bool | None = None,
+        vary_aperture: bool | None = None,
+        vary_outer_segment: bool | None = None,
+        vary_macular: bool | None = None,
+        aperture: str | None = None,
+        image_size=None,
+        qe_rank_tolerance: float | None = None,
+        allow_negative_irradiance: bool | None = None,
+    ):
         super().__init__()
-        if params is None:
-            params = DEFAULTS
-        if not isinstance(params, ConeMosaicSamplingDefaults):
-            raise TypeError(f"params must be a ConeMosaicSamplingDefaults or None, got {type(params).__name__}")
-        pick = lambda value, name: getattr(params, name) if value is None else value  # noqa: E731
-        integration_time_s = pick(integration_time_s, "integration_time_s")
-        noise = pick(noise, "noise")
-        eccentricity_varying = pick(eccentricity_varying, "eccentricity_varying")
-        aperture = pick(aperture, "aperture")
-        qe_rank_tolerance = pick(qe_rank_tolerance, "qe_rank_tolerance")
-        allow_negative_irradiance = pick(allow_negative_irradiance, "allow_negative_irradiance")
+        params, v = _checks.resolve_defaults(
+            params,
+            ConeMosaicSamplingDefaults,
+            integration_time_s=integration_time_s,
+            noise=noise,
+            eccentricity_varying=eccentricity_varying,
+            aperture=aperture,
+            qe_rank_tolerance=qe_rank_tolerance,
+            allow_negative_irradiance=allow_negative_irradiance,
+        )
+        integration_time_s, noise, eccentricity_varying, aperture, qe_rank_tolerance, allow_negative_irradiance = (
+            v.values()
+        )
         self.params = params
         if not isinstance(mosaic, ConeMosaic):
             raise TypeError(f"mosaic must be a ConeMosaic, got {type(mosaic).__name__}")
@@ -179,7 +198,7 @@ class ConeMosaicSampling(nn.Module):
         self.register_buffer("aperture_diameter_um", diam_um)
         self._derived = DerivedCache()
         self.image_size = None if image_size is None else tuple(int(v) for v in image_size)
-        self._qe_factors()                                    # checks the pigment tables cover the wavelengths
+        self._qe_factors()  # checks the pigment tables cover the wavelengths
         if self.image_size is not None:
             self._csr(*self.image_size)
 
@@ -206,16 +225,25 @@ class ConeMosaicSampling(nn.Module):
         return math.pi * (self.aperture_diameter_um * 1e-6 / 2) ** 2
 
     def _qe_factors(self):
-        return self._derived.get("qe", (self.wavelengths_nm, self.cone_types, self.positions_deg), self._make_qe,
-                                 key=(self.vary_outer_segment, self.vary_macular, self.qe_rank_tolerance))
+        return self._derived.get(
+            "qe",
+            (self.wavelengths_nm, self.cone_types, self.positions_deg),
+            self._make_qe,
+            key=(self.vary_outer_segment, self.vary_macular, self.qe_rank_tolerance),
+        )
 
     def _make_qe(self):
         """Per-type low-rank quantal efficiency: coefficients ``(N, R)``, basis ``(3, R, L)``, rank, residuals."""
         dev = self.wavelengths_nm.device
         wl = self.wavelengths_nm.detach().cpu()
         types = self.cone_types.detach().cpu()
-        qe = quantal_efficiency(wl, types, self.eccentricity_deg.detach().cpu(),
-                                vary_outer_segment=self.vary_outer_segment, vary_macular=self.vary_macular)
+        qe = quantal_efficiency(
+            wl,
+            types,
+            self.eccentricity_deg.detach().cpu(),
+            vary_outer_segment=self.vary_outer_segment,
+            vary_macular=self.vary_macular,
+        )
         tol = self.qe_rank_tolerance
         factors, bases, errors = [], [], []
         for c in range(3):
@@ -226,8 +254,8 @@ class ConeMosaicSampling(nn.Module):
                 errors.append(0.0)
                 continue
             u, sv, vh = torch.linalg.svd(rows, full_matrices=False)
-            total = float((sv ** 2).sum())
-            resid = torch.sqrt(torch.clamp(total - torch.cumsum(sv ** 2, 0), min=0) / max(total, 1e-300))
+            total = float((sv**2).sum())
+            resid = torch.sqrt(torch.clamp(total - torch.cumsum(sv**2, 0), min=0) / max(total, 1e-300))
             r = int(torch.nonzero(resid <= tol)[0]) + 1 if bool((resid <= tol).any()) else sv.numel()
             factors.append(u[:, :r] * sv[:r])
             bases.append(vh[:r])
@@ -262,17 +290,24 @@ class ConeMosaicSampling(nn.Module):
 
     def _points(self):
         """Aperture sample points: offsets ``(P, 2)`` deg, owner ``(P,)``, weights ``(P,)``, on the buffers' device."""
+
         def build():
             ecc = self.eccentricity_deg.detach().cpu().numpy()
             um_per_deg = mm_per_deg(ecc) * 1e3
             diam = self.aperture_diameter_um.detach().cpu().numpy()
-            offsets, owner, weights = _aperture_points(diam / um_per_deg, self.pixel_size_deg, self.aperture,
-                                                       self.params)
+            offsets, owner, weights = _aperture_points(
+                diam / um_per_deg, self.pixel_size_deg, self.aperture, self.params
+            )
             dev = self.positions_deg.device
-            return (torch.as_tensor(offsets, device=dev), torch.as_tensor(owner, device=dev),
-                    torch.as_tensor(weights, device=dev))
-        return self._derived.get("points", (self.positions_deg, self.aperture_diameter_um), build,
-                                 key=(self.pixel_size_deg, self.aperture))
+            return (
+                torch.as_tensor(offsets, device=dev),
+                torch.as_tensor(owner, device=dev),
+                torch.as_tensor(weights, device=dev),
+            )
+
+        return self._derived.get(
+            "points", (self.positions_deg, self.aperture_diameter_um), build, key=(self.pixel_size_deg, self.aperture)
+        )
 
     @property
     def point_offsets_deg(self) -> torch.Tensor:
@@ -291,9 +326,12 @@ class ConeMosaicSampling(nn.Module):
 
     def _csr(self, h: int, w: int):
         """The CSR sampling matrices for an ``(H, W)`` image (kept until a buffer changes)."""
-        return self._derived.get("csr", (self.positions_deg, self.aperture_diameter_um, self.cone_types),
-                                 lambda: self._build_csr(h, w),
-                                 key=(h, w, self.pixel_size_deg, self.aperture, self.image_center_deg))
+        return self._derived.get(
+            "csr",
+            (self.positions_deg, self.aperture_diameter_um, self.cone_types),
+            lambda: self._build_csr(h, w),
+            key=(h, w, self.pixel_size_deg, self.aperture, self.image_center_deg),
+        )
 
     # ------------------------------------------------------------------ geometry
     @property
@@ -303,8 +341,13 @@ class ConeMosaicSampling(nn.Module):
     @property
     def quantal_efficiency(self) -> torch.Tensor:
         """Full per-cone quantal efficiency ``(N, L)`` (float64; what the low-rank factors approximate)."""
-        return quantal_efficiency(self.wavelengths_nm, self.cone_types, self.eccentricity_deg,
-                                  vary_outer_segment=self.vary_outer_segment, vary_macular=self.vary_macular)
+        return quantal_efficiency(
+            self.wavelengths_nm,
+            self.cone_types,
+            self.eccentricity_deg,
+            vary_outer_segment=self.vary_outer_segment,
+            vary_macular=self.vary_macular,
+        )
 
     def _pixel_coordinates(self, points_deg: torch.Tensor, h: int, w: int):
         a = self.pixel_size_deg
@@ -314,12 +357,12 @@ class ConeMosaicSampling(nn.Module):
         return row, col
 
     def _check_inside(self, row, col, h, w):
-        if not _checks.input_checks_enabled():     # a data-dependent check (eye positions): reads the device
+        if not _checks.input_checks_enabled():  # a data-dependent check (eye positions): reads the device
             return
         eps = 1e-9
         bad = (row < -eps) | (row > h - 1 + eps) | (col < -eps) | (col > w - 1 + eps)
         if bool(bad.any()):
-            outside = bad.reshape(-1, self.point_owner.numel()).any(0)          # per aperture point, any frame
+            outside = bad.reshape(-1, self.point_owner.numel()).any(0)  # per aperture point, any frame
             n_bad = int(torch.unique(self.point_owner[outside]).numel())
             ext_x = (w - 1) * self.pixel_size_deg / 2
             ext_y = (h - 1) * self.pixel_size_deg / 2
@@ -328,7 +371,8 @@ class ConeMosaicSampling(nn.Module):
                 f"x in [{self.image_center_deg[0] - ext_x:.4g}, {self.image_center_deg[0] + ext_x:.4g}] and "
                 f"y in [{self.image_center_deg[1] - ext_y:.4g}, {self.image_center_deg[1] + ext_y:.4g}] deg; "
                 f"the mosaic spans {self.mosaic.size_deg} deg around {self.mosaic.center_deg}: use a larger "
-                "image or a smaller mosaic")
+                "image or a smaller mosaic"
+            )
 
     def _build_csr(self, h: int, w: int):
         """One CSR matrix (cones of the type × pixels) per cone type, as (crow, col, values) triplets."""
@@ -348,12 +392,14 @@ class ConeMosaicSampling(nn.Module):
             local[idx] = torch.arange(idx.numel(), device=idx.device)
             sel = torch.nonzero(self.cone_types[self.point_owner] == c).flatten()
             owner = local[self.point_owner[sel]].repeat(4)
-            pix = torch.cat([r0[sel] * w + c0[sel], r0[sel] * w + c1[sel], r1[sel] * w + c0[sel],
-                             r1[sel] * w + c1[sel]])
+            pix = torch.cat(
+                [r0[sel] * w + c0[sel], r0[sel] * w + c1[sel], r1[sel] * w + c0[sel], r1[sel] * w + c1[sel]]
+            )
             a, b = fr[sel], fc[sel]
             val = torch.cat([(1 - a) * (1 - b), (1 - a) * b, a * (1 - b), a * b]) * self.point_weight[sel].repeat(4)
-            coo = torch.sparse_coo_tensor(torch.stack([owner, pix]), val, (idx.numel(), h * w),
-                                          check_invariants=False).coalesce()
+            coo = torch.sparse_coo_tensor(
+                torch.stack([owner, pix]), val, (idx.numel(), h * w), check_invariants=False
+            ).coalesce()
             with warnings.catch_warnings():
                 warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
                 csr = coo.to_sparse_csr()
@@ -386,33 +432,35 @@ class ConeMosaicSampling(nn.Module):
                 continue
             with warnings.catch_warnings():
                 warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
-                mat = torch.sparse_csr_tensor(crow, col, val.to(reduced.dtype), (idx.numel(), h * w),
-                                              check_invariants=False)
-            dense = reduced[:, k].reshape(b * r, h * w).T                      # (HW, B·R): this type's images only
-            z = (mat @ dense).reshape(idx.numel(), b, r).permute(1, 0, 2)      # (B, N_k, R)
+                mat = torch.sparse_csr_tensor(
+                    crow, col, val.to(reduced.dtype), (idx.numel(), h * w), check_invariants=False
+                )
+            dense = reduced[:, k].reshape(b * r, h * w).T  # (HW, B·R): this type's images only
+            z = (mat @ dense).reshape(idx.numel(), b, r).permute(1, 0, 2)  # (B, N_k, R)
             out = out.index_copy(1, idx, z)
-        return out                                                              # (B, N, R)
+        return out  # (B, N, R)
 
     def _sample_moving(self, reduced: torch.Tensor, eye_deg: torch.Tensor) -> torch.Tensor:
         b, c, r, h, w = reduced.shape
         pts = (self.positions_deg[self.point_owner] + self.point_offsets_deg).to(reduced.dtype)
-        moved = pts[None] + eye_deg.to(reduced.dtype)[:, None, :]             # (B, P, 2)
+        moved = pts[None] + eye_deg.to(reduced.dtype)[:, None, :]  # (B, P, 2)
         row, col = self._pixel_coordinates(moved, h, w)
         self._check_inside(row, col, h, w)
         gx = 2 * col / max(w - 1, 1) - 1
         gy = 2 * row / max(h - 1, 1) - 1
-        grid = torch.stack([gx, gy], -1)                                       # (B, P, 2)
+        grid = torch.stack([gx, gy], -1)  # (B, P, 2)
         types = self.cone_types[self.point_owner]
         weight = self.point_weight.to(reduced.dtype)
         out = torch.zeros(b, r, self.n_cones, dtype=reduced.dtype, device=reduced.device)
-        for c in range(3):                                  # each point reads only its own type's R images
+        for c in range(3):  # each point reads only its own type's R images
             sel = torch.nonzero(types == c).flatten()
             if sel.numel() == 0:
                 continue
-            samples = nn.functional.grid_sample(reduced[:, c], grid[:, sel][:, None], mode="bilinear",
-                                                padding_mode="border", align_corners=True)[:, :, 0]   # (B, R, P_c)
+            samples = nn.functional.grid_sample(
+                reduced[:, c], grid[:, sel][:, None], mode="bilinear", padding_mode="border", align_corners=True
+            )[:, :, 0]  # (B, R, P_c)
             out = out.index_add(2, self.point_owner[sel], samples * weight[sel])
-        return out.permute(0, 2, 1)                                             # (B, N, R)
+        return out.permute(0, 2, 1)  # (B, N, R)
 
     def mean_excitations(self, irradiance: torch.Tensor, *, eye_positions_deg=None) -> torch.Tensor:
         """Noise-free excitations (same shapes as :meth:`forward`)."""
@@ -421,8 +469,9 @@ class ConeMosaicSampling(nn.Module):
         b = irradiance.shape[0]
         t = irradiance.shape[1] if video else 1
         x = irradiance.reshape(b * t, *irradiance.shape[-3:])
-        mean = self.excitations_from_reduced(self.reduce_spectrum(x), eye_positions_deg=eye_positions_deg,
-                                             frames=(b, t) if video else None)
+        mean = self.excitations_from_reduced(
+            self.reduce_spectrum(x), eye_positions_deg=eye_positions_deg, frames=(b, t) if video else None
+        )
         return mean.reshape(b, t, -1) if video else mean
 
     def excitations_from_reduced(self, reduced: torch.Tensor, *, eye_positions_deg=None, frames=None) -> torch.Tensor:
@@ -444,8 +493,9 @@ class ConeMosaicSampling(nn.Module):
         scale = (self.integration_time_s * self.aperture_area_m2).to(z.dtype)
         return (z * coeff).sum(-1) * scale
 
-    def forward(self, irradiance: torch.Tensor, *, eye_positions_deg=None,
-                generator: torch.Generator | None = None) -> torch.Tensor:
+    def forward(
+        self, irradiance: torch.Tensor, *, eye_positions_deg=None, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         return self.add_noise(self.mean_excitations(irradiance, eye_positions_deg=eye_positions_deg), generator)
 
     def add_noise(self, mean: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -454,10 +504,12 @@ class ConeMosaicSampling(nn.Module):
             return mean
         if self.noise == "poisson":
             counts = torch.poisson(mean.detach().clamp(min=0), generator=generator)
-            return counts + (mean - mean.detach())      # exact integers; gradient of the mean
+            return counts + (mean - mean.detach())  # exact integers; gradient of the mean
         eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
         return mean + mean.clamp(min=0).sqrt() * eps
 
     def extra_repr(self) -> str:
-        return (f"N={self.n_cones}, L={self.wavelengths_nm.numel()}, pixel={self.pixel_size_deg * 60:.3g} arcmin, "
-                f"t={self.integration_time_s} s, noise={self.noise!r}, qe_rank={self.qe_rank}")
+        return (
+            f"N={self.n_cones}, L={self.wavelengths_nm.numel()}, pixel={self.pixel_size_deg * 60:.3g} arcmin, "
+            f"t={self.integration_time_s} s, noise={self.noise!r}, qe_rank={self.qe_rank}"
+        )

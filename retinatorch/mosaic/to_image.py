@@ -10,6 +10,7 @@ The corner indices and weights are computed once (scipy Delaunay) and stored as 
 a fixed sparse linear operator: differentiable, batched, on any device. Linear interpolation reproduces
 a smooth field to second order in the cone spacing (tested).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -47,8 +48,16 @@ class MosaicToImage(nn.Module):
         ``(B, N)`` -> ``(B, 3, H, W)`` (``"lms"``) or ``(B, 1, H, W)`` (``"single"``).
     """
 
-    def __init__(self, mosaic: ConeMosaic, image_size, params: MosaicToImageDefaults | None = None, *,
-                 mode: str | None = None, pixel_size_deg: float | None = None, center_deg=None):
+    def __init__(
+        self,
+        mosaic: ConeMosaic,
+        image_size,
+        params: MosaicToImageDefaults | None = None,
+        *,
+        mode: str | None = None,
+        pixel_size_deg: float | None = None,
+        center_deg=None,
+    ):
         super().__init__()
         if params is None:
             params = MosaicToImageDefaults()
@@ -66,8 +75,11 @@ class MosaicToImage(nn.Module):
             raise ValueError(f"image_size must be positive, got {image_size}")
         self.image_size = (h, w)
         cx, cy = mosaic.center_deg if center_deg is None else (float(c) for c in center_deg)
-        pix = (_checks.check_positive_scalar(pixel_size_deg, "pixel_size_deg") if pixel_size_deg is not None
-               else max(mosaic.size_deg[0] / w, mosaic.size_deg[1] / h))
+        pix = (
+            _checks.check_positive_scalar(pixel_size_deg, "pixel_size_deg")
+            if pixel_size_deg is not None
+            else max(mosaic.size_deg[0] / w, mosaic.size_deg[1] / h)
+        )
         xs = cx + (np.arange(w) - (w - 1) / 2) * pix
         ys = cy + ((h - 1) / 2 - np.arange(h)) * pix
         gx, gy = np.meshgrid(xs, ys)
@@ -89,7 +101,7 @@ class MosaicToImage(nn.Module):
                 tri = Delaunay(pts)
                 simplex = tri.find_simplex(grid)
                 inside = simplex >= 0
-                trans = tri.transform[simplex[inside]]                       # (M, 3, 2)
+                trans = tri.transform[simplex[inside]]  # (M, 3, 2)
                 b = np.einsum("mij,mj->mi", trans[:, :2], grid[inside] - trans[:, 2])
                 idx[inside] = tri.simplices[simplex[inside]]
                 wgt[inside] = np.concatenate([b, 1 - b.sum(1, keepdims=True)], 1)

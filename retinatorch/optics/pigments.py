@@ -11,6 +11,7 @@ References:
     Stockman, Sharpe & Fach (1999) Vision Res. 39, 2901, doi:10.1016/S0042-6989(98)00225-9.
     Bone, Landrum & Cains (1992) Vision Res. 32, 105, doi:10.1016/0042-6989(92)90118-3.
 """
+
 from __future__ import annotations
 
 import torch

@@ -37,6 +37,7 @@ References:
     Berendschot, van de Kraats & van Norren (2001) J. Opt. Soc. Am. A 18, 1535 (Stiles–Crawford, ρ = 0.041 mm⁻²).
     Watson (2015) Computing human optical point spread functions. J. Vis. 15(2):26, doi:10.1167/15.2.26.
 """
+
 from __future__ import annotations
 
 import math
@@ -48,8 +49,14 @@ from .. import _checks
 from ..units import defocus_diopters_to_um
 from .zernike import zernike_osa
 
-__all__ = ["lca_diopters", "wavefront_psf", "ARCMIN_PER_RADIAN", "STILES_CRAWFORD_RHO_PER_MM2",
-           "pupil_sampling", "psf_from_pupil"]
+__all__ = [
+    "lca_diopters",
+    "wavefront_psf",
+    "ARCMIN_PER_RADIAN",
+    "STILES_CRAWFORD_RHO_PER_MM2",
+    "pupil_sampling",
+    "psf_from_pupil",
+]
 
 ARCMIN_PER_RADIAN = 180.0 * 60.0 / math.pi
 #: Stiles–Crawford apodisation coefficient at 550 nm, mm⁻² (Berendschot et al. 2001; ISETBio default).
@@ -97,9 +104,16 @@ class PupilSampling:
     wavelengths_nm: torch.Tensor
 
 
-def pupil_sampling(n_coefficients: int, *, wavelengths_nm, num_samples: int, sample_spacing_arcmin: float,
-                   measured_pupil_diameter_mm: float, pupil_diameter_mm: float,
-                   check_nyquist: bool = True) -> PupilSampling:
+def pupil_sampling(
+    n_coefficients: int,
+    *,
+    wavelengths_nm,
+    num_samples: int,
+    sample_spacing_arcmin: float,
+    measured_pupil_diameter_mm: float,
+    pupil_diameter_mm: float,
+    check_nyquist: bool = True,
+) -> PupilSampling:
     """Pupil grid and Zernike basis for :func:`psf_from_pupil` (see the module docstring)."""
     n = int(num_samples)
     if n < 8:
@@ -112,32 +126,40 @@ def pupil_sampling(n_coefficients: int, *, wavelengths_nm, num_samples: int, sam
     p_meas = _checks.check_positive_scalar(measured_pupil_diameter_mm, "measured_pupil_diameter_mm")
     p = _checks.check_positive_scalar(pupil_diameter_mm, "pupil_diameter_mm")
     if p > p_meas * (1 + 1e-12):
-        raise ValueError(f"pupil_diameter_mm ({p}) must not exceed measured_pupil_diameter_mm ({p_meas}): "
-                         "Zernike coefficients do not extrapolate beyond the measured pupil")
+        raise ValueError(
+            f"pupil_diameter_mm ({p}) must not exceed measured_pupil_diameter_mm ({p_meas}): "
+            "Zernike coefficients do not extrapolate beyond the measured pupil"
+        )
     if check_nyquist:
         max_spacing = float(wl.min()) * 1e-6 / (2 * p) * ARCMIN_PER_RADIAN
         if sample_spacing_arcmin > max_spacing * (1 + 1e-9):
             raise ValueError(
                 f"sample_spacing_arcmin={sample_spacing_arcmin:g} under-samples the PSF of a {p:g} mm pupil at "
-                f"{float(wl.min()):g} nm: it must be <= λ/(2p) = {max_spacing:.4g} arcmin (else the OTF wraps)")
+                f"{float(wl.min()):g} nm: it must be <= λ/(2p) = {max_spacing:.4g} arcmin (else the OTF wraps)"
+            )
     pos_index = torch.arange(n, dtype=torch.float64) - n // 2
     lists, counts = [], []
     for lam in wl.tolist():
-        dx = lam * 1e-6 / dth / n                                   # mm per pupil sample
+        dx = lam * 1e-6 / dth / n  # mm per pupil sample
         x = (pos_index * dx)[None, :].expand(n, n)
-        y = (-pos_index * dx)[:, None].expand(n, n)                 # row 0 = +y
-        rho = torch.sqrt(x ** 2 + y ** 2) / (p_meas / 2)
+        y = (-pos_index * dx)[:, None].expand(n, n)  # row 0 = +y
+        rho = torch.sqrt(x**2 + y**2) / (p_meas / 2)
         inside = (rho <= p / p_meas).flatten()
         idx = torch.nonzero(inside).flatten()
         r = rho.flatten()[idx]
         th = torch.atan2(y.flatten()[idx], x.flatten()[idx])
-        basis = torch.stack([zernike_osa(j, r, th) for j in range(n_coefficients)]) if n_coefficients else \
-            torch.zeros(0, idx.numel(), dtype=torch.float64)
+        basis = (
+            torch.stack([zernike_osa(j, r, th) for j in range(n_coefficients)])
+            if n_coefficients
+            else torch.zeros(0, idx.numel(), dtype=torch.float64)
+        )
         lists.append((idx, basis, (r * p_meas / 2) ** 2, dx))
         counts.append(idx.numel())
     if min(counts) < 4:
-        raise ValueError(f"the pupil covers only {min(counts)} samples of the {n}x{n} grid: increase num_samples "
-                         "or sample_spacing_arcmin")
+        raise ValueError(
+            f"the pupil covers only {min(counts)} samples of the {n}x{n} grid: increase num_samples "
+            "or sample_spacing_arcmin"
+        )
     m = max(counts)
     L = wl.numel()
     index = torch.full((L, m), n * n, dtype=torch.long)
@@ -154,9 +176,16 @@ def pupil_sampling(n_coefficients: int, *, wavelengths_nm, num_samples: int, sam
     return PupilSampling(n, index, valid, basis, r2, dx, wl)
 
 
-def _coefficients_per_wavelength(zernike_um: torch.Tensor, n_coeff: int, wl: torch.Tensor, *,
-                                 measured_wavelength_nm: float, measured_pupil_diameter_mm: float, lca: bool,
-                                 defocus_diopters) -> torch.Tensor:
+def _coefficients_per_wavelength(
+    zernike_um: torch.Tensor,
+    n_coeff: int,
+    wl: torch.Tensor,
+    *,
+    measured_wavelength_nm: float,
+    measured_pupil_diameter_mm: float,
+    lca: bool,
+    defocus_diopters,
+) -> torch.Tensor:
     """``(B, J)`` coefficients -> ``(B, L, J)`` with LCA and extra defocus added to ``c_4``."""
     b = zernike_um.shape[0]
     c = zernike_um[:, None, :].expand(b, wl.numel(), zernike_um.shape[1])
@@ -166,7 +195,7 @@ def _coefficients_per_wavelength(zernike_um: torch.Tensor, n_coeff: int, wl: tor
     if lca:
         diopters = diopters - lca_diopters(wl, measured_wavelength_nm).to(zernike_um.dtype).to(zernike_um.device)
     d_extra = torch.as_tensor(defocus_diopters, dtype=zernike_um.dtype, device=zernike_um.device)
-    d_total = diopters[None, :] + (d_extra.reshape(-1, 1) if d_extra.ndim else d_extra)     # (B or 1, L)
+    d_total = diopters[None, :] + (d_extra.reshape(-1, 1) if d_extra.ndim else d_extra)  # (B or 1, L)
     c4 = defocus_diopters_to_um(d_total, torch.tensor(measured_pupil_diameter_mm, dtype=zernike_um.dtype))
     add = torch.zeros(1, 1, n_coeff, dtype=zernike_um.dtype, device=zernike_um.device)
     add = add + torch.nn.functional.one_hot(torch.tensor(DEFOCUS_J), n_coeff).to(zernike_um) * c4[..., None]
@@ -182,7 +211,7 @@ def check_phase_sampling(wavefront_um: torch.Tensor, sampling: PupilSampling) ->
     n = sampling.num_samples
     with torch.no_grad():
         w = wavefront_um.detach()
-        idx = sampling.index.to(w.device)                                   # (L, M), ascending, padding = N*N
+        idx = sampling.index.to(w.device)  # (L, M), ascending, padding = N*N
         valid = sampling.valid.to(w.device)
         m = idx.shape[-1]
         h_ok = ((idx[:, 1:] - idx[:, :-1]) == 1) & valid[:, 1:] & valid[:, :-1]
@@ -191,7 +220,7 @@ def check_phase_sampling(wavefront_um: torch.Tensor, sampling: PupilSampling) ->
         pos = torch.searchsorted(idx, below).clamp(max=m - 1)
         v_ok = (torch.gather(idx, 1, pos) == below) & valid & torch.gather(valid, 1, pos)
         dv = ((w - torch.gather(w, -1, pos.expand(w.shape))).abs() * v_ok).amax(-1)
-        step = torch.maximum(dh, dv).to(torch.float64)                       # (B, L) µm
+        step = torch.maximum(dh, dv).to(torch.float64)  # (B, L) µm
         waves = step / (sampling.wavelengths_nm.to(step) * 1e-3)
         worst = float(waves.max())
     if worst >= 0.5:
@@ -199,13 +228,23 @@ def check_phase_sampling(wavefront_um: torch.Tensor, sampling: PupilSampling) ->
         raise ValueError(
             f"the pupil is under-sampled: the wavefront changes by {worst:.2f} waves between neighbouring pupil "
             f"samples at {float(sampling.wavelengths_nm[L]):g} nm (must be < 0.5): the PSF (geometric blur) "
-            f"does not fit in its {n}-sample field; increase num_samples")
+            f"does not fit in its {n}-sample field; increase num_samples"
+        )
 
 
-def psf_from_pupil(zernike_um: torch.Tensor, sampling: PupilSampling, *, measured_wavelength_nm: float = 550.0,
-                   measured_pupil_diameter_mm: float, lca: bool = True, defocus_diopters=0.0,
-                   stiles_crawford_rho_per_mm2: float | None = None, check_sampling: bool = True,
-                   aperture_diameter_mm=None, normalize: bool = True) -> torch.Tensor:
+def psf_from_pupil(
+    zernike_um: torch.Tensor,
+    sampling: PupilSampling,
+    *,
+    measured_wavelength_nm: float = 550.0,
+    measured_pupil_diameter_mm: float,
+    lca: bool = True,
+    defocus_diopters=0.0,
+    stiles_crawford_rho_per_mm2: float | None = None,
+    check_sampling: bool = True,
+    aperture_diameter_mm=None,
+    normalize: bool = True,
+) -> torch.Tensor:
     """PSFs ``(B, L, N, N)`` (each summing to 1) for coefficients ``(B, J)`` on a prepared :class:`PupilSampling`.
 
     ``aperture_diameter_mm`` (``(B,)``, each <= the sampling's calculation pupil) stops each eye down to its
@@ -224,10 +263,16 @@ def psf_from_pupil(zernike_um: torch.Tensor, sampling: PupilSampling, *, measure
     J = sampling.basis.shape[1]
     if zernike_um.shape[-1] > J:
         raise ValueError(f"zernike_um has {zernike_um.shape[-1]} coefficients but the pupil basis holds {J}")
-    c = _coefficients_per_wavelength(zernike_um, J, wl, measured_wavelength_nm=measured_wavelength_nm,
-                                     measured_pupil_diameter_mm=measured_pupil_diameter_mm, lca=lca,
-                                     defocus_diopters=defocus_diopters)
-    w = torch.einsum("blj,ljm->blm", c, sampling.basis.to(dtype=dtype, device=dev))          # µm
+    c = _coefficients_per_wavelength(
+        zernike_um,
+        J,
+        wl,
+        measured_wavelength_nm=measured_wavelength_nm,
+        measured_pupil_diameter_mm=measured_pupil_diameter_mm,
+        lca=lca,
+        defocus_diopters=defocus_diopters,
+    )
+    w = torch.einsum("blj,ljm->blm", c, sampling.basis.to(dtype=dtype, device=dev))  # µm
     if check_sampling:
         check_phase_sampling(w, sampling)
     phase = (-2 * math.pi) * w / (wl.to(dtype=dtype, device=dev)[None, :, None] * 1e-3)
@@ -237,11 +282,12 @@ def psf_from_pupil(zernike_um: torch.Tensor, sampling: PupilSampling, *, measure
     if aperture_diameter_mm is not None:
         d = torch.as_tensor(aperture_diameter_mm, dtype=torch.float64).to(dev).reshape(-1)
         if d.numel() not in (1, zernike_um.shape[0]):
-            raise ValueError(f"aperture_diameter_mm must be a scalar or ({zernike_um.shape[0]},), got shape "
-                             f"{tuple(d.shape)}")
+            raise ValueError(
+                f"aperture_diameter_mm must be a scalar or ({zernike_um.shape[0]},), got shape {tuple(d.shape)}"
+            )
         if not bool(torch.isfinite(d).all()) or bool((d <= 0).any()):
             raise ValueError(f"aperture_diameter_mm must be finite and > 0, got {d.tolist()}")
-        inside = sampling.r2_mm2.to(dev)[None] <= (d / 2).reshape(-1, 1, 1) ** 2 * (1 + 1e-12)      # (B, L, M)
+        inside = sampling.r2_mm2.to(dev)[None] <= (d / 2).reshape(-1, 1, 1) ** 2 * (1 + 1e-12)  # (B, L, M)
         if bool((inside & sampling.valid.to(dev)[None]).sum(-1).min() < 4):
             raise ValueError(f"aperture_diameter_mm={d.min().item():g} covers fewer than 4 pupil samples")
         amp = amp * inside.to(dtype)
@@ -259,10 +305,20 @@ def psf_from_pupil(zernike_um: torch.Tensor, sampling: PupilSampling, *, measure
     return psf / psf.sum(dim=(-2, -1), keepdim=True)
 
 
-def wavefront_psf(zernike_um, *, wavelengths_nm, measured_pupil_diameter_mm: float, pupil_diameter_mm: float,
-                  measured_wavelength_nm: float = 550.0, num_samples: int, sample_spacing_arcmin: float,
-                  lca: bool = True, stiles_crawford=None, defocus_diopters=0.0,
-                  check_sampling: bool = True) -> torch.Tensor:
+def wavefront_psf(
+    zernike_um,
+    *,
+    wavelengths_nm,
+    measured_pupil_diameter_mm: float,
+    pupil_diameter_mm: float,
+    measured_wavelength_nm: float = 550.0,
+    num_samples: int,
+    sample_spacing_arcmin: float,
+    lca: bool = True,
+    stiles_crawford=None,
+    defocus_diopters=0.0,
+    check_sampling: bool = True,
+) -> torch.Tensor:
     """Point-spread functions from OSA Zernike coefficients (module docstring; ISETBio ``wvfCompute``).
 
     Args:
@@ -298,14 +354,28 @@ def wavefront_psf(zernike_um, *, wavelengths_nm, measured_pupil_diameter_mm: flo
     zb = z[None] if single else z
     if zb.shape[-1] < 1:
         raise ValueError("zernike_um must hold at least one coefficient")
-    rho_sc = (STILES_CRAWFORD_RHO_PER_MM2 if stiles_crawford is True else
-              (float(stiles_crawford) if stiles_crawford else None))
-    sampling = pupil_sampling(max(zb.shape[-1], DEFOCUS_J + 1), wavelengths_nm=wavelengths_nm,
-                              num_samples=num_samples, sample_spacing_arcmin=sample_spacing_arcmin,
-                              measured_pupil_diameter_mm=measured_pupil_diameter_mm,
-                              pupil_diameter_mm=pupil_diameter_mm, check_nyquist=check_sampling)
-    psf = psf_from_pupil(zb, sampling, measured_wavelength_nm=measured_wavelength_nm,
-                         measured_pupil_diameter_mm=measured_pupil_diameter_mm, lca=lca,
-                         defocus_diopters=defocus_diopters, stiles_crawford_rho_per_mm2=rho_sc,
-                         check_sampling=check_sampling)
+    rho_sc = (
+        STILES_CRAWFORD_RHO_PER_MM2
+        if stiles_crawford is True
+        else (float(stiles_crawford) if stiles_crawford else None)
+    )
+    sampling = pupil_sampling(
+        max(zb.shape[-1], DEFOCUS_J + 1),
+        wavelengths_nm=wavelengths_nm,
+        num_samples=num_samples,
+        sample_spacing_arcmin=sample_spacing_arcmin,
+        measured_pupil_diameter_mm=measured_pupil_diameter_mm,
+        pupil_diameter_mm=pupil_diameter_mm,
+        check_nyquist=check_sampling,
+    )
+    psf = psf_from_pupil(
+        zb,
+        sampling,
+        measured_wavelength_nm=measured_wavelength_nm,
+        measured_pupil_diameter_mm=measured_pupil_diameter_mm,
+        lca=lca,
+        defocus_diopters=defocus_diopters,
+        stiles_crawford_rho_per_mm2=rho_sc,
+        check_sampling=check_sampling,
+    )
     return psf[0] if single else psf

@@ -31,6 +31,7 @@ References:
     Thibos et al. (2002) doi:10.1364/JOSAA.19.002329; Jaeken & Artal (2012) doi:10.1167/iovs.11-8993;
     Polans et al. (2015) doi:10.1364/OPTICA.2.000124.
 """
+
 from __future__ import annotations
 
 import math
@@ -44,12 +45,25 @@ from .. import _checks
 from .._cache import DerivedCache
 from ..datasets import zernike as zdata
 from ..datasets.pigments import lens_unit_density
-from .wavefront import (ARCMIN_PER_RADIAN, DEFOCUS_J, STILES_CRAWFORD_RHO_PER_MM2, PupilSampling,
-                        _coefficients_per_wavelength, psf_from_pupil, pupil_sampling)
+from .wavefront import (
+    ARCMIN_PER_RADIAN,
+    DEFOCUS_J,
+    STILES_CRAWFORD_RHO_PER_MM2,
+    PupilSampling,
+    _coefficients_per_wavelength,
+    psf_from_pupil,
+    pupil_sampling,
+)
 from .zernike import zernike_osa
 
-__all__ = ["WavefrontOptics", "WavefrontOpticsDefaults", "convolve_psf", "padded_fft_size", "sample_thibos_zernike",
-           "max_wavefront_slope_mrad"]
+__all__ = [
+    "WavefrontOptics",
+    "WavefrontOpticsDefaults",
+    "convolve_psf",
+    "padded_fft_size",
+    "sample_thibos_zernike",
+    "max_wavefront_slope_mrad",
+]
 
 
 @dataclass(frozen=True)
@@ -62,9 +76,9 @@ class WavefrontOpticsDefaults:
     lca: bool = True
     defocus_diopters: float = 0.0
     lens_density: float = 1.0
-    focal_length_mm: float = 17.1883          # ISETBio human optics (59.94 D)
+    focal_length_mm: float = 17.1883  # ISETBio human optics (59.94 D)
     stiles_crawford: bool = False
-    psf_radius_factor: float = 32.0           # PSF radius beyond the geometric blur, in λ_max/p
+    psf_radius_factor: float = 32.0  # PSF radius beyond the geometric blur, in λ_max/p
     max_fine_samples: int = 2048
     psf_sampling: str = "area"
     padding: str = "mean"
@@ -73,12 +87,15 @@ class WavefrontOpticsDefaults:
 
 DEFAULTS = WavefrontOpticsDefaults()
 
+
 class _Plan(NamedTuple):
     psf_size_px: int
     oversampling: int
     num_fine_samples: int
     fine_spacing_arcmin: float
     sampling: PupilSampling
+
+
 LEARNABLE = ("zernike_um", "defocus_diopters", "lens_density")
 
 
@@ -112,8 +129,14 @@ def _is_smooth(n: int, primes=(2, 3, 5, 7)) -> bool:
     return n == 1
 
 
-def max_wavefront_slope_mrad(coefficients_um: torch.Tensor, *, measured_pupil_diameter_mm: float,
-                             pupil_diameter_mm: float, n_rings: int = 24, n_angles: int = 48) -> float:
+def max_wavefront_slope_mrad(
+    coefficients_um: torch.Tensor,
+    *,
+    measured_pupil_diameter_mm: float,
+    pupil_diameter_mm: float,
+    n_rings: int = 24,
+    n_angles: int = 48,
+) -> float:
     """Largest |∇W| (µm/mm = mrad) over the calculation pupil for coefficients ``(..., J)``."""
     c = coefficients_um.detach().to(torch.float64).reshape(-1, coefficients_um.shape[-1])
     r_max = pupil_diameter_mm / measured_pupil_diameter_mm
@@ -124,19 +147,20 @@ def max_wavefront_slope_mrad(coefficients_um: torch.Tensor, *, measured_pupil_di
     h = 1e-5
 
     def w_at(xx, yy):
-        r = torch.sqrt(xx ** 2 + yy ** 2)
+        r = torch.sqrt(xx**2 + yy**2)
         t = torch.atan2(yy, xx)
-        basis = torch.stack([zernike_osa(j, r, t) for j in range(c.shape[-1])])     # (J, P)
-        return c @ basis                                                             # (C, P)
+        basis = torch.stack([zernike_osa(j, r, t) for j in range(c.shape[-1])])  # (J, P)
+        return c @ basis  # (C, P)
 
     gx = (w_at(x + h, y) - w_at(x - h, y)) / (2 * h)
     gy = (w_at(x, y + h) - w_at(x, y - h)) / (2 * h)
-    slope = torch.sqrt(gx ** 2 + gy ** 2) / (measured_pupil_diameter_mm / 2)         # µm per mm
+    slope = torch.sqrt(gx**2 + gy**2) / (measured_pupil_diameter_mm / 2)  # µm per mm
     return float(slope.max())
 
 
-def convolve_psf(radiance: torch.Tensor, psf: torch.Tensor, *, padding: str = "mean",
-                 otf: torch.Tensor | None = None) -> torch.Tensor:
+def convolve_psf(
+    radiance: torch.Tensor, psf: torch.Tensor, *, padding: str = "mean", otf: torch.Tensor | None = None
+) -> torch.Tensor:
     """Linear (non-wrapping) convolution of each band with its PSF by FFT; output keeps ``H×W``.
 
     Args:
@@ -168,8 +192,9 @@ def convolve_psf(radiance: torch.Tensor, psf: torch.Tensor, *, padding: str = "m
     return out
 
 
-def sample_thibos_zernike(n: int, pupil_diameter_mm: float, generator: torch.Generator | None = None, *,
-                          device=None) -> torch.Tensor:
+def sample_thibos_zernike(
+    n: int, pupil_diameter_mm: float, generator: torch.Generator | None = None, *, device=None
+) -> torch.Tensor:
     """Random virtual eyes: ``(n, J)`` OSA coefficients (µm) ~ N(Thibos mean, Thibos covariance).
 
     ``pupil_diameter_mm`` must be one of the measured pupils (3.0, 4.5, 6.0, 7.5 mm); the coefficients
@@ -229,51 +254,88 @@ class WavefrontOptics(nn.Module):
         torch.Size([1, 31, 32, 32])
     """
 
-    def __init__(self, params: WavefrontOpticsDefaults | None = None, *, wavelengths_nm, pixel_size_deg: float,
-                 zernike_um=None, measured_pupil_diameter_mm: float | None = None,
-                 pupil_diameter_mm: float | None = None, measured_wavelength_nm: float | None = None,
-                 lca: bool | None = None, defocus_diopters: float | None = None, lens_density: float | None = None,
-                 focal_length_mm: float | None = None, stiles_crawford=None, learnable=(),
-                 psf_size_px: int | None = None, psf_sampling: str | None = None, padding: str | None = None,
-                 psf_radius_factor: float | None = None, max_fine_samples: int | None = None,
-                 object_distance_m: float | None = None, image_size=None, allow_negative_radiance: bool | None = None):
+    def __init__(
+        self,
+        params: WavefrontOpticsDefaults | None = None,
+        *,
+        wavelengths_nm,
+        pixel_size_deg: float,
+        zernike_um=None,
+        measured_pupil_diameter_mm: float | None = None,
+        pupil_diameter_mm: float | None = None,
+        measured_wavelength_nm: float | None = None,
+        lca: bool | None = None,
+        defocus_diopters: float | None = None,
+        lens_density: float | None = None,
+        focal_length_mm: float | None = None,
+        stiles_crawford=None,
+        learnable=(),
+        psf_size_px: int | None = None,
+        psf_sampling: str | None = None,
+        padding: str | None = None,
+        psf_radius_factor: float | None = None,
+        max_fine_samples: int | None = None,
+        object_distance_m: float | None = None,
+        image_size=None,
+        allow_negative_radiance: bool | None = None,
+    ):
         super().__init__()
-        if params is None:
-            params = DEFAULTS
-        if not isinstance(params, WavefrontOpticsDefaults):
-            raise TypeError(f"params must be a WavefrontOpticsDefaults or None, got {type(params).__name__}")
-        pick = lambda value, name: getattr(params, name) if value is None else value  # noqa: E731
-        measured_pupil_diameter_mm = pick(measured_pupil_diameter_mm, "measured_pupil_diameter_mm")
-        pupil_diameter_mm = pick(pupil_diameter_mm, "pupil_diameter_mm")
-        measured_wavelength_nm = pick(measured_wavelength_nm, "measured_wavelength_nm")
-        lca = pick(lca, "lca")
-        defocus_diopters = pick(defocus_diopters, "defocus_diopters")
-        lens_density = pick(lens_density, "lens_density")
-        focal_length_mm = pick(focal_length_mm, "focal_length_mm")
-        stiles_crawford = pick(stiles_crawford, "stiles_crawford")
-        psf_sampling = pick(psf_sampling, "psf_sampling")
-        padding = pick(padding, "padding")
-        psf_radius_factor = pick(psf_radius_factor, "psf_radius_factor")
-        max_fine_samples = pick(max_fine_samples, "max_fine_samples")
-        allow_negative_radiance = pick(allow_negative_radiance, "allow_negative_radiance")
+        params, v = _checks.resolve_defaults(
+            params,
+            WavefrontOpticsDefaults,
+            measured_pupil_diameter_mm=measured_pupil_diameter_mm,
+            pupil_diameter_mm=pupil_diameter_mm,
+            measured_wavelength_nm=measured_wavelength_nm,
+            lca=lca,
+            defocus_diopters=defocus_diopters,
+            lens_density=lens_density,
+            focal_length_mm=focal_length_mm,
+            stiles_crawford=stiles_crawford,
+            psf_sampling=psf_sampling,
+            padding=padding,
+            psf_radius_factor=psf_radius_factor,
+            max_fine_samples=max_fine_samples,
+            allow_negative_radiance=allow_negative_radiance,
+        )
+        (
+            measured_pupil_diameter_mm,
+            pupil_diameter_mm,
+            measured_wavelength_nm,
+            lca,
+            defocus_diopters,
+            lens_density,
+            focal_length_mm,
+            stiles_crawford,
+            psf_sampling,
+            padding,
+            psf_radius_factor,
+            max_fine_samples,
+            allow_negative_radiance,
+        ) = v.values()
         self.params = params
         wl = _checks.as_tensor(wavelengths_nm, "wavelengths_nm", dtype=torch.float64).flatten()
         _checks.check_finite(wl, "wavelengths_nm")
         self.pixel_size_deg = _checks.check_positive_scalar(pixel_size_deg, "pixel_size_deg")
-        self.measured_pupil_diameter_mm = _checks.check_positive_scalar(measured_pupil_diameter_mm,
-                                                                        "measured_pupil_diameter_mm")
+        self.measured_pupil_diameter_mm = _checks.check_positive_scalar(
+            measured_pupil_diameter_mm, "measured_pupil_diameter_mm"
+        )
         self.pupil_diameter_mm = _checks.check_positive_scalar(pupil_diameter_mm, "pupil_diameter_mm")
         if self.pupil_diameter_mm > self.measured_pupil_diameter_mm * (1 + 1e-12):
-            raise ValueError(f"pupil_diameter_mm ({pupil_diameter_mm}) must not exceed measured_pupil_diameter_mm "
-                             f"({measured_pupil_diameter_mm})")
+            raise ValueError(
+                f"pupil_diameter_mm ({pupil_diameter_mm}) must not exceed measured_pupil_diameter_mm "
+                f"({measured_pupil_diameter_mm})"
+            )
         self.measured_wavelength_nm = _checks.check_positive_scalar(measured_wavelength_nm, "measured_wavelength_nm")
         self.focal_length_mm = _checks.check_positive_scalar(focal_length_mm, "focal_length_mm")
         self.lca = bool(lca)
         self.psf_sampling = _checks.check_choice(psf_sampling, "psf_sampling", ("area", "point"))
         self.padding = _checks.check_choice(padding, "padding", ("mean", "zero"))
         self.allow_negative_radiance = bool(allow_negative_radiance)
-        self.stiles_crawford_rho = (STILES_CRAWFORD_RHO_PER_MM2 if stiles_crawford is True else
-                                    (float(stiles_crawford) if stiles_crawford else None))
+        self.stiles_crawford_rho = (
+            STILES_CRAWFORD_RHO_PER_MM2
+            if stiles_crawford is True
+            else (float(stiles_crawford) if stiles_crawford else None)
+        )
         self.psf_radius_factor = float(psf_radius_factor)
         self.max_fine_samples = int(max_fine_samples)
         if psf_size_px is not None and (int(psf_size_px) < 1 or int(psf_size_px) % 2 == 0):
@@ -294,8 +356,10 @@ class WavefrontOptics(nn.Module):
 
         if zernike_um is None:
             if self.measured_pupil_diameter_mm != 3.0:
-                raise ValueError("zernike_um=None is ISETBio's standard human (Thibos 3 mm mean): it needs "
-                                 f"measured_pupil_diameter_mm=3.0, got {measured_pupil_diameter_mm}")
+                raise ValueError(
+                    "zernike_um=None is ISETBio's standard human (Thibos 3 mm mean): it needs "
+                    f"measured_pupil_diameter_mm=3.0, got {measured_pupil_diameter_mm}"
+                )
             z = zdata.thibos_mean(3.0)
         else:
             z = _checks.as_tensor(zernike_um, "zernike_um", dtype=torch.float64)
@@ -319,9 +383,9 @@ class WavefrontOptics(nn.Module):
         # PSFs, OTFs, the sampling plan and the lens transmittance derive from the buffers above: they live in
         # this cache and are rebuilt whenever a buffer is replaced or edited in place (load_state_dict too)
         self._derived = DerivedCache()
-        self._pupil_grid = None                          # (key, PupilSampling on the CPU): see _make_plan
-        self.lens_transmittance()                        # checks the lens table covers the wavelengths
-        self._plan()                                     # raises now for a request that cannot be met
+        self._pupil_grid = None  # (key, PupilSampling on the CPU): see _make_plan
+        self.lens_transmittance()  # checks the lens table covers the wavelengths
+        self._plan()  # raises now for a request that cannot be met
         if not self._psf_depends_on_parameters():
             with torch.no_grad():
                 self.psf()
@@ -345,9 +409,16 @@ class WavefrontOptics(nn.Module):
         return self.zernike_um.ndim == 2
 
     def _config_key(self) -> tuple:
-        return (self.pixel_size_deg, self.measured_pupil_diameter_mm, self.pupil_diameter_mm,
-                self.measured_wavelength_nm, self.lca, self.psf_radius_factor, self.max_fine_samples,
-                self.fixed_psf_size_px)
+        return (
+            self.pixel_size_deg,
+            self.measured_pupil_diameter_mm,
+            self.pupil_diameter_mm,
+            self.measured_wavelength_nm,
+            self.lca,
+            self.psf_radius_factor,
+            self.max_fine_samples,
+            self.fixed_psf_size_px,
+        )
 
     def _plan_sources(self) -> tuple:
         # a learnable PSF keeps the plan it was built with (its support must not change while it trains)
@@ -357,8 +428,9 @@ class WavefrontOptics(nn.Module):
 
     def _plan(self) -> _Plan:
         """The sampling plan (support K, oversampling s, pupil grid) for the current buffers (cached)."""
-        return self._derived.get("plan", self._plan_sources(), self._make_plan,
-                                 key=(self._config_key(), self.wavelengths_nm.device))
+        return self._derived.get(
+            "plan", self._plan_sources(), self._make_plan, key=(self._config_key(), self.wavelengths_nm.device)
+        )
 
     def _make_plan(self) -> _Plan:
         wl = self.wavelengths_nm.detach().to(device="cpu", dtype=torch.float64)
@@ -368,20 +440,27 @@ class WavefrontOptics(nn.Module):
         lam_min_mm, lam_max_mm = float(wl.min()) * 1e-6, float(wl.max()) * 1e-6
         p = self.pupil_diameter_mm
         s = max(1, math.ceil(2 * p * pix_rad / lam_min_mm - 1e-9))
-        s += (s % 2 == 0)
-        coeffs = _coefficients_per_wavelength(z.reshape(-1, n_coeff), n_coeff, wl,
-                                              measured_wavelength_nm=self.measured_wavelength_nm,
-                                              measured_pupil_diameter_mm=self.measured_pupil_diameter_mm,
-                                              lca=self.lca, defocus_diopters=self.defocus_diopters.detach().cpu())
-        geom_rad = 1e-3 * max_wavefront_slope_mrad(coeffs, measured_pupil_diameter_mm=self.measured_pupil_diameter_mm,
-                                                   pupil_diameter_mm=p)
+        s += s % 2 == 0
+        coeffs = _coefficients_per_wavelength(
+            z.reshape(-1, n_coeff),
+            n_coeff,
+            wl,
+            measured_wavelength_nm=self.measured_wavelength_nm,
+            measured_pupil_diameter_mm=self.measured_pupil_diameter_mm,
+            lca=self.lca,
+            defocus_diopters=self.defocus_diopters.detach().cpu(),
+        )
+        geom_rad = 1e-3 * max_wavefront_slope_mrad(
+            coeffs, measured_pupil_diameter_mm=self.measured_pupil_diameter_mm, pupil_diameter_mm=p
+        )
         radius_rad = 1.25 * geom_rad + self.psf_radius_factor * lam_max_mm / p
         if self.fixed_psf_size_px is None:
             if pix_rad > radius_rad:
                 raise ValueError(
                     f"pixels of {self.pixel_size_deg:g} deg are coarser than the whole PSF support "
                     f"({math.degrees(radius_rad):.3g} deg): the optics cannot be represented at this sampling; "
-                    "use finer pixels or leave the optics out")
+                    "use finer pixels or leave the optics out"
+                )
             k = 2 * math.ceil(radius_rad / pix_rad) + 1
             # widen the support (by at most a few pixels) so the fine grid s·K has only small prime factors:
             # the pupil FFT of an N with a large prime factor is 2-3x slower (e.g. N = 261 = 9·29)
@@ -397,20 +476,36 @@ class WavefrontOptics(nn.Module):
             raise ValueError(
                 f"this optics needs {n_fine} PSF samples per side ({k} px x oversampling {s}; geometric blur "
                 f"{math.degrees(geom_rad) * 60:.1f} arcmin) > max_fine_samples={self.max_fine_samples}: reduce the "
-                "pupil, the defocus or the pixel size, or raise max_fine_samples")
+                "pupil, the defocus or the pixel size, or raise max_fine_samples"
+            )
         spacing = pix_rad / s * ARCMIN_PER_RADIAN
         # the pupil grid depends on these numbers alone: kept on the CPU, keyed on their values, so a new plan
         # with the same grid (after .to(), or an edit that leaves the support unchanged) does not rebuild it
         key = (n_coeff, n_fine, spacing, p, self.measured_pupil_diameter_mm, tuple(wl.tolist()))
         entry = self._pupil_grid
         if entry is None or entry[0] != key:
-            entry = (key, pupil_sampling(n_coeff, wavelengths_nm=wl, num_samples=n_fine, sample_spacing_arcmin=spacing,
-                                         measured_pupil_diameter_mm=self.measured_pupil_diameter_mm,
-                                         pupil_diameter_mm=p))
+            entry = (
+                key,
+                pupil_sampling(
+                    n_coeff,
+                    wavelengths_nm=wl,
+                    num_samples=n_fine,
+                    sample_spacing_arcmin=spacing,
+                    measured_pupil_diameter_mm=self.measured_pupil_diameter_mm,
+                    pupil_diameter_mm=p,
+                ),
+            )
             self._pupil_grid = entry
         ps, dev = entry[1], self.wavelengths_nm.device
-        sampling = PupilSampling(ps.num_samples, ps.index.to(dev), ps.valid.to(dev), ps.basis.to(dev),
-                                 ps.r2_mm2.to(dev), ps.dx_mm.to(dev), ps.wavelengths_nm.to(dev))
+        sampling = PupilSampling(
+            ps.num_samples,
+            ps.index.to(dev),
+            ps.valid.to(dev),
+            ps.basis.to(dev),
+            ps.r2_mm2.to(dev),
+            ps.dx_mm.to(dev),
+            ps.wavelengths_nm.to(dev),
+        )
         return _Plan(k, s, n_fine, spacing, sampling)
 
     @property
@@ -443,11 +538,15 @@ class WavefrontOptics(nn.Module):
     def _fine_psf(self, dtype) -> torch.Tensor:
         """``(B or 1, L, sK, sK)`` PSFs at the fine spacing, from the current parameters."""
         z = self.zernike_um.to(dtype)
-        return psf_from_pupil(z if z.ndim == 2 else z[None], self._sampling(),
-                              measured_wavelength_nm=self.measured_wavelength_nm,
-                              measured_pupil_diameter_mm=self.measured_pupil_diameter_mm, lca=self.lca,
-                              defocus_diopters=self.defocus_diopters.to(dtype),
-                              stiles_crawford_rho_per_mm2=self.stiles_crawford_rho)
+        return psf_from_pupil(
+            z if z.ndim == 2 else z[None],
+            self._sampling(),
+            measured_wavelength_nm=self.measured_wavelength_nm,
+            measured_pupil_diameter_mm=self.measured_pupil_diameter_mm,
+            lca=self.lca,
+            defocus_diopters=self.defocus_diopters.to(dtype),
+            stiles_crawford_rho_per_mm2=self.stiles_crawford_rho,
+        )
 
     #: fine-grid complex samples per block of wavelengths (bounds the memory of a PSF computation: a 301-λ,
     #: 1215² plan would otherwise hold several 7 GB arrays at once)
@@ -459,22 +558,40 @@ class WavefrontOptics(nn.Module):
         plan = self._plan()
         full = plan.sampling
         L = full.wavelengths_nm.numel()
-        step = max(1, self._FINE_BLOCK_ELEMENTS // max(1, z.shape[0] * plan.num_fine_samples ** 2))
+        step = max(1, self._FINE_BLOCK_ELEMENTS // max(1, z.shape[0] * plan.num_fine_samples**2))
         blocks = []
         for start in range(0, L, step):
             sl = slice(start, min(L, start + step))
-            sampling = full if (start == 0 and sl.stop == L) else type(full)(
-                full.num_samples, full.index[sl], full.valid[sl], full.basis[sl], full.r2_mm2[sl], full.dx_mm[sl],
-                full.wavelengths_nm[sl])
-            fine = psf_from_pupil(z, sampling, measured_wavelength_nm=self.measured_wavelength_nm,
-                                  measured_pupil_diameter_mm=self.measured_pupil_diameter_mm, lca=self.lca,
-                                  defocus_diopters=defocus, stiles_crawford_rho_per_mm2=self.stiles_crawford_rho,
-                                  aperture_diameter_mm=aperture, normalize=False)
+            sampling = (
+                full
+                if (start == 0 and sl.stop == L)
+                else type(full)(
+                    full.num_samples,
+                    full.index[sl],
+                    full.valid[sl],
+                    full.basis[sl],
+                    full.r2_mm2[sl],
+                    full.dx_mm[sl],
+                    full.wavelengths_nm[sl],
+                )
+            )
+            fine = psf_from_pupil(
+                z,
+                sampling,
+                measured_wavelength_nm=self.measured_wavelength_nm,
+                measured_pupil_diameter_mm=self.measured_pupil_diameter_mm,
+                lca=self.lca,
+                defocus_diopters=defocus,
+                stiles_crawford_rho_per_mm2=self.stiles_crawford_rho,
+                aperture_diameter_mm=aperture,
+                normalize=False,
+            )
             blocks.append(self._pixel_psf(fine, plan))
         return blocks[0] if len(blocks) == 1 else torch.cat(blocks, dim=1)
 
-    def psf_for(self, zernike_um: torch.Tensor, *, defocus_diopters=None, pupil_diameter_mm=None,
-                dtype=torch.float64) -> torch.Tensor:
+    def psf_for(
+        self, zernike_um: torch.Tensor, *, defocus_diopters=None, pupil_diameter_mm=None, dtype=torch.float64
+    ) -> torch.Tensor:
         """Pixel-grid PSFs ``(B, L, K, K)`` for other eyes ``(B, J)`` on this layer's sampling plan (pupil,
         wavelengths, pixel size, support): the batched path of random-eye augmentation.
 
@@ -492,14 +609,19 @@ class WavefrontOptics(nn.Module):
         if z.shape[1] > n_coeff:
             raise ValueError(f"zernike_um has {z.shape[1]} coefficients; this layer's pupil basis holds {n_coeff}")
         z = nn.functional.pad(z, (0, n_coeff - z.shape[1]))
-        d = self.defocus_diopters.to(dtype) if defocus_diopters is None else torch.as_tensor(
-            defocus_diopters, dtype=dtype, device=dev)
+        d = (
+            self.defocus_diopters.to(dtype)
+            if defocus_diopters is None
+            else torch.as_tensor(defocus_diopters, dtype=dtype, device=dev)
+        )
         aperture = None
         if pupil_diameter_mm is not None:
             aperture = torch.as_tensor(pupil_diameter_mm, dtype=torch.float64, device=dev).reshape(-1)
             if _checks.input_checks_enabled() and bool((aperture > self.pupil_diameter_mm * (1 + 1e-12)).any()):
-                raise ValueError(f"pupil_diameter_mm must be <= this layer's pupil ({self.pupil_diameter_mm:g} mm), "
-                                 f"got max {float(aperture.max()):g}")
+                raise ValueError(
+                    f"pupil_diameter_mm must be <= this layer's pupil ({self.pupil_diameter_mm:g} mm), "
+                    f"got max {float(aperture.max()):g}"
+                )
         return self._blocked_pixel_psf(z, d, aperture)
 
     def _compute_psf(self, dtype) -> torch.Tensor:
@@ -517,7 +639,7 @@ class WavefrontOptics(nn.Module):
         else:
             spec = torch.fft.fftshift(torch.fft.fft2(torch.fft.ifftshift(fine, dim=(-2, -1))), dim=(-2, -1))
             c = plan.num_fine_samples // 2
-            block = spec[..., c - k // 2:c + k // 2 + 1, c - k // 2:c + k // 2 + 1]
+            block = spec[..., c - k // 2 : c + k // 2 + 1, c - k // 2 : c + k // 2 + 1]
             psf = torch.fft.fftshift(torch.fft.ifft2(torch.fft.ifftshift(block, dim=(-2, -1))), dim=(-2, -1)).real
             psf = psf / psf.sum(dim=(-2, -1), keepdim=True)
         return psf
@@ -532,8 +654,12 @@ class WavefrontOptics(nn.Module):
         ``dtype`` on every call where a learnable parameter needs its gradient)."""
         if torch.is_grad_enabled() and self._psf_depends_on_parameters():
             return self._compute_psf(dtype)
-        psf = self._derived.get("psf", self._psf_sources(), lambda: self._compute_psf(torch.float64),
-                                key=(self._config_key(), self.stiles_crawford_rho, self.psf_sampling))
+        psf = self._derived.get(
+            "psf",
+            self._psf_sources(),
+            lambda: self._compute_psf(torch.float64),
+            key=(self._config_key(), self.stiles_crawford_rho, self.psf_sampling),
+        )
         return psf.to(dtype)
 
     def psf_fine(self, dtype=torch.float64) -> torch.Tensor:
@@ -573,8 +699,14 @@ class WavefrontOptics(nn.Module):
         if torch.is_grad_enabled() and self._psf_depends_on_parameters():
             return self.kernel_spectrum(self.psf(dtype), size)
         psf64 = self.psf(torch.float64)
-        return self._derived.get("otf", (psf64,), lambda: self.kernel_spectrum(psf64, size).to(
-            torch.complex128 if dtype == torch.float64 else torch.complex64), key=(size, dtype))
+        return self._derived.get(
+            "otf",
+            (psf64,),
+            lambda: self.kernel_spectrum(psf64, size).to(
+                torch.complex128 if dtype == torch.float64 else torch.complex64
+            ),
+            key=(size, dtype),
+        )
 
     # ----- forward -----
     def irradiance_factor(self, pupil_diameter_mm=None):
@@ -582,15 +714,15 @@ class WavefrontOptics(nn.Module):
         pupil, or a float64 tensor for a tensor of pupils ``pupil_diameter_mm``."""
         if pupil_diameter_mm is None:
             n = self.focal_length_mm / self.pupil_diameter_mm
-            return math.pi / (1 + 4 * n ** 2 * (1 + abs(self.magnification)) ** 2)
+            return math.pi / (1 + 4 * n**2 * (1 + abs(self.magnification)) ** 2)
         n = self.focal_length_mm / torch.as_tensor(pupil_diameter_mm, dtype=torch.float64)
-        return math.pi / (1 + 4 * n ** 2 * (1 + abs(self.magnification)) ** 2)
+        return math.pi / (1 + 4 * n**2 * (1 + abs(self.magnification)) ** 2)
 
     def _lens_unit_density(self) -> torch.Tensor:
         wl = self.wavelengths_nm
         try:
             return lens_unit_density(wl.detach().cpu()).to(wl.device)
-        except ValueError as e:              # outside the table: only a lens of density 0 can go there
+        except ValueError as e:  # outside the table: only a lens of density 0 can go there
             if "lens_density" in self.learnable or float(self.lens_density) != 0:
                 raise ValueError(f"{e}; set lens_density=0 to use wavelengths outside the lens table") from None
         return torch.zeros_like(wl)
@@ -599,8 +731,11 @@ class WavefrontOptics(nn.Module):
         """``10^(-lens_density · D(λ))`` ``(L,)`` with D the unit lens density (Stockman & Sharpe table)."""
         if torch.is_grad_enabled() and self.lens_density.requires_grad:
             return 10.0 ** (-self.lens_density * self._lens_unit_density())
-        return self._derived.get("lens", (self.lens_density, self.wavelengths_nm),
-                                 lambda: 10.0 ** (-self.lens_density * self._lens_unit_density()))
+        return self._derived.get(
+            "lens",
+            (self.lens_density, self.wavelengths_nm),
+            lambda: 10.0 ** (-self.lens_density * self._lens_unit_density()),
+        )
 
     def check_input(self, radiance: torch.Tensor) -> torch.Tensor:
         """Raise a clear error unless ``radiance`` is a ``(B, L, H, W)`` float tensor this layer can take (its
@@ -609,17 +744,21 @@ class WavefrontOptics(nn.Module):
         _checks.check_tensor(radiance, "radiance")
         _checks.check_ndim(radiance, "radiance", 4, f"(B, {self.wavelengths_nm.numel()}, H, W)")
         if radiance.shape[1] != self.wavelengths_nm.numel():
-            raise ValueError(f"radiance must have {self.wavelengths_nm.numel()} wavelength bands, got shape "
-                             f"{tuple(radiance.shape)}")
+            raise ValueError(
+                f"radiance must have {self.wavelengths_nm.numel()} wavelength bands, got shape {tuple(radiance.shape)}"
+            )
         _checks.check_finite(radiance, "radiance")
         if not self.allow_negative_radiance and _checks.input_checks_enabled():
             if radiance.numel() and float(radiance.detach().min()) < 0:
-                raise ValueError(f"radiance must be >= 0, got minimum {float(radiance.detach().min()):.6g} (the "
-                                 "natural display's exact spectra go negative: build the optics with "
-                                 "allow_negative_radiance=True, or the display with clip_negative=True)")
+                raise ValueError(
+                    f"radiance must be >= 0, got minimum {float(radiance.detach().min()):.6g} (the "
+                    "natural display's exact spectra go negative: build the optics with "
+                    "allow_negative_radiance=True, or the display with clip_negative=True)"
+                )
         if self.batched_eyes and radiance.shape[0] != self.zernike_um.shape[0]:
-            raise ValueError(f"radiance batch ({radiance.shape[0]}) must match the {self.zernike_um.shape[0]} "
-                             "eyes in zernike_um")
+            raise ValueError(
+                f"radiance batch ({radiance.shape[0]}) must match the {self.zernike_um.shape[0]} eyes in zernike_um"
+            )
         return radiance
 
     def apply_psf(self, radiance: torch.Tensor, psf: torch.Tensor, *, pupil_diameter_mm=None) -> torch.Tensor:
@@ -639,8 +778,9 @@ class WavefrontOptics(nn.Module):
         self.check_input(radiance)
         _checks.check_tensor(psf, "psf")
         if psf.ndim not in (3, 4) or psf.shape[-3] != radiance.shape[1]:
-            raise ValueError(f"psf must be (L, K, K) or (B, L, K, K) with L = {radiance.shape[1]}, got shape "
-                             f"{tuple(psf.shape)}")
+            raise ValueError(
+                f"psf must be (L, K, K) or (B, L, K, K) with L = {radiance.shape[1]}, got shape {tuple(psf.shape)}"
+            )
         out = convolve_psf(radiance, psf.to(radiance.dtype), padding=self.padding)
         return out * self._irradiance_scale(radiance, pupil_diameter_mm)
 
@@ -649,8 +789,9 @@ class WavefrontOptics(nn.Module):
         lens = self.lens_transmittance().to(device=radiance.device, dtype=radiance.dtype)
         if pupil_diameter_mm is None:
             return (self.irradiance_factor() * lens).reshape(1, -1, 1, 1)
-        factor = self.irradiance_factor(torch.as_tensor(pupil_diameter_mm, dtype=torch.float64,
-                                                        device=radiance.device).reshape(-1))
+        factor = self.irradiance_factor(
+            torch.as_tensor(pupil_diameter_mm, dtype=torch.float64, device=radiance.device).reshape(-1)
+        )
         return factor.to(radiance.dtype).reshape(-1, 1, 1, 1) * lens.reshape(1, -1, 1, 1)
 
     def forward(self, radiance: torch.Tensor) -> torch.Tensor:
@@ -661,20 +802,42 @@ class WavefrontOptics(nn.Module):
 
     # ----- constructors -----
     @classmethod
-    def diffraction_limited(cls, params: WavefrontOpticsDefaults | None = None, *, wavelengths_nm,
-                            pixel_size_deg: float, pupil_diameter_mm: float | None = None, lca: bool = False,
-                            **kwargs) -> "WavefrontOptics":
+    def diffraction_limited(
+        cls,
+        params: WavefrontOpticsDefaults | None = None,
+        *,
+        wavelengths_nm,
+        pixel_size_deg: float,
+        pupil_diameter_mm: float | None = None,
+        lca: bool = False,
+        **kwargs,
+    ) -> WavefrontOptics:
         """Aberration-free optics (no LCA unless asked for), calculation pupil = measured pupil (default
         ``params.pupil_diameter_mm``)."""
         if pupil_diameter_mm is None:
             pupil_diameter_mm = (params or DEFAULTS).pupil_diameter_mm
         kwargs.setdefault("measured_pupil_diameter_mm", pupil_diameter_mm)
-        return cls(params, wavelengths_nm=wavelengths_nm, pixel_size_deg=pixel_size_deg, zernike_um=torch.zeros(15),
-                   pupil_diameter_mm=pupil_diameter_mm, lca=lca, **kwargs)
+        return cls(
+            params,
+            wavelengths_nm=wavelengths_nm,
+            pixel_size_deg=pixel_size_deg,
+            zernike_um=torch.zeros(15),
+            pupil_diameter_mm=pupil_diameter_mm,
+            lca=lca,
+            **kwargs,
+        )
 
     @classmethod
-    def from_thibos(cls, pupil_diameter_mm: float, subject=None, *, wavelengths_nm, pixel_size_deg: float,
-                    eye: str = "right", **kwargs) -> "WavefrontOptics":
+    def from_thibos(
+        cls,
+        pupil_diameter_mm: float,
+        subject=None,
+        *,
+        wavelengths_nm,
+        pixel_size_deg: float,
+        eye: str = "right",
+        **kwargs,
+    ) -> WavefrontOptics:
         """Thibos et al. (2002) eyes: the sample mean (``subject=None``) or subject index 0..99 (or 0..69).
 
         The coefficients come from the smallest measurement pupil >= ``pupil_diameter_mm`` (3, 4.5, 6, 7.5 mm).
@@ -687,15 +850,23 @@ class WavefrontOptics(nn.Module):
             subjects = zdata.thibos_subjects(meas, eye)
             i = int(subject)
             if not 0 <= i < subjects.shape[0]:
-                raise ValueError(f"subject must be in 0..{subjects.shape[0] - 1} for the {meas} mm Thibos data, "
-                                 f"got {subject}")
+                raise ValueError(
+                    f"subject must be in 0..{subjects.shape[0] - 1} for the {meas} mm Thibos data, got {subject}"
+                )
             z = subjects[i]
-        return cls(wavelengths_nm=wavelengths_nm, pixel_size_deg=pixel_size_deg, zernike_um=z,
-                   measured_pupil_diameter_mm=meas, pupil_diameter_mm=p, **kwargs)
+        return cls(
+            wavelengths_nm=wavelengths_nm,
+            pixel_size_deg=pixel_size_deg,
+            zernike_um=z,
+            measured_pupil_diameter_mm=meas,
+            pupil_diameter_mm=p,
+            **kwargs,
+        )
 
     @staticmethod
-    def jaeken_artal_zernike(subject: int, eye: str, eccentricity_deg: float, *,
-                             subtract_central_refraction: bool = True) -> torch.Tensor:
+    def jaeken_artal_zernike(
+        subject: int, eye: str, eccentricity_deg: float, *, subtract_central_refraction: bool = True
+    ) -> torch.Tensor:
         """Jaeken & Artal (2012) coefficients ``(15,)`` at a horizontal eccentricity (linear interpolation in
         1° steps); piston and tilt zeroed (they only shift the PSF); with ``subtract_central_refraction``
         the subject's foveal defocus is removed (ISETBio's ``subtractCentralRefraction``)."""
@@ -723,15 +894,30 @@ class WavefrontOptics(nn.Module):
         return z
 
     @classmethod
-    def from_jaeken_artal(cls, subject: int, eye: str, eccentricity_deg: float, *, wavelengths_nm,
-                          pixel_size_deg: float, pupil_diameter_mm: float = zdata.JAEKEN_ARTAL_PUPIL_MM,
-                          subtract_central_refraction: bool = True, **kwargs) -> "WavefrontOptics":
+    def from_jaeken_artal(
+        cls,
+        subject: int,
+        eye: str,
+        eccentricity_deg: float,
+        *,
+        wavelengths_nm,
+        pixel_size_deg: float,
+        pupil_diameter_mm: float = zdata.JAEKEN_ARTAL_PUPIL_MM,
+        subtract_central_refraction: bool = True,
+        **kwargs,
+    ) -> WavefrontOptics:
         """Jaeken & Artal (2012) eye at a horizontal eccentricity (4 mm measurement pupil, in focus at 550 nm)."""
-        z = cls.jaeken_artal_zernike(subject, eye, eccentricity_deg,
-                                     subtract_central_refraction=subtract_central_refraction)
-        return cls(wavelengths_nm=wavelengths_nm, pixel_size_deg=pixel_size_deg, zernike_um=z,
-                   measured_pupil_diameter_mm=zdata.JAEKEN_ARTAL_PUPIL_MM, pupil_diameter_mm=pupil_diameter_mm,
-                   **kwargs)
+        z = cls.jaeken_artal_zernike(
+            subject, eye, eccentricity_deg, subtract_central_refraction=subtract_central_refraction
+        )
+        return cls(
+            wavelengths_nm=wavelengths_nm,
+            pixel_size_deg=pixel_size_deg,
+            zernike_um=z,
+            measured_pupil_diameter_mm=zdata.JAEKEN_ARTAL_PUPIL_MM,
+            pupil_diameter_mm=pupil_diameter_mm,
+            **kwargs,
+        )
 
     @staticmethod
     def polans_zernike(subject: int, eccentricity_deg, *, subtract_central_refraction: bool = True) -> torch.Tensor:
@@ -751,8 +937,10 @@ class WavefrontOptics(nn.Module):
         hs = torch.unique(data["horizontal_ecc_deg"][s])
         vs = torch.unique(data["vertical_ecc_deg"][s])
         if not (float(hs[0]) <= hx <= float(hs[-1]) and float(vs[0]) <= vy <= float(vs[-1])):
-            raise ValueError(f"eccentricity_deg must lie in horizontal [{float(hs[0]):g}, {float(hs[-1]):g}] and "
-                             f"vertical [{float(vs[0]):g}, {float(vs[-1]):g}] deg, got {(hx, vy)}")
+            raise ValueError(
+                f"eccentricity_deg must lie in horizontal [{float(hs[0]):g}, {float(hs[-1]):g}] and "
+                f"vertical [{float(vs[0]):g}, {float(vs[-1]):g}] deg, got {(hx, vy)}"
+            )
 
         def at(hh, vv):
             m = (data["horizontal_ecc_deg"][s] == hh) & (data["vertical_ecc_deg"][s] == vv)
@@ -766,23 +954,43 @@ class WavefrontOptics(nn.Module):
 
         h0, h1, th = bracket(hs, hx)
         v0, v1, tv = bracket(vs, vy)
-        z = ((1 - th) * (1 - tv) * at(h0, v0) + th * (1 - tv) * at(h1, v0)
-             + (1 - th) * tv * at(h0, v1) + th * tv * at(h1, v1))
+        z = (
+            (1 - th) * (1 - tv) * at(h0, v0)
+            + th * (1 - tv) * at(h1, v0)
+            + (1 - th) * tv * at(h0, v1)
+            + th * tv * at(h1, v1)
+        )
         if subtract_central_refraction:
             z = z.clone()
             z[DEFOCUS_J] -= at(0.0, 0.0)[DEFOCUS_J]
         return z
 
     @classmethod
-    def from_polans(cls, subject: int, eccentricity_deg, *, wavelengths_nm, pixel_size_deg: float,
-                    pupil_diameter_mm: float = zdata.POLANS_PUPIL_MM, subtract_central_refraction: bool = True,
-                    **kwargs) -> "WavefrontOptics":
+    def from_polans(
+        cls,
+        subject: int,
+        eccentricity_deg,
+        *,
+        wavelengths_nm,
+        pixel_size_deg: float,
+        pupil_diameter_mm: float = zdata.POLANS_PUPIL_MM,
+        subtract_central_refraction: bool = True,
+        **kwargs,
+    ) -> WavefrontOptics:
         """Polans et al. (2015) right eye at ``(horizontal, vertical)`` eccentricity (4 mm measurement pupil)."""
         z = cls.polans_zernike(subject, eccentricity_deg, subtract_central_refraction=subtract_central_refraction)
-        return cls(wavelengths_nm=wavelengths_nm, pixel_size_deg=pixel_size_deg, zernike_um=z,
-                   measured_pupil_diameter_mm=zdata.POLANS_PUPIL_MM, pupil_diameter_mm=pupil_diameter_mm, **kwargs)
+        return cls(
+            wavelengths_nm=wavelengths_nm,
+            pixel_size_deg=pixel_size_deg,
+            zernike_um=z,
+            measured_pupil_diameter_mm=zdata.POLANS_PUPIL_MM,
+            pupil_diameter_mm=pupil_diameter_mm,
+            **kwargs,
+        )
 
     def extra_repr(self) -> str:
-        return (f"L={self.wavelengths_nm.numel()}, pixel={self.pixel_size_deg * 60:.3g} arcmin, "
-                f"pupil={self.pupil_diameter_mm} mm (measured {self.measured_pupil_diameter_mm}), "
-                f"psf={self.psf_size_px} px x{self.oversampling}, learnable={self.learnable}")
+        return (
+            f"L={self.wavelengths_nm.numel()}, pixel={self.pixel_size_deg * 60:.3g} arcmin, "
+            f"pupil={self.pupil_diameter_mm} mm (measured {self.measured_pupil_diameter_mm}), "
+            f"psf={self.psf_size_px} px x{self.oversampling}, learnable={self.learnable}"
+        )

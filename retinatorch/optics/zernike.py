@@ -15,6 +15,7 @@ References:
     Thibos, Applegate, Schwiegerling & Webb (2002) Standards for reporting the optical aberrations
     of eyes. J. Refract. Surg. 18, S652, doi:10.3928/1081-597X-20020901-30 (ANSI Z80.28).
 """
+
 from __future__ import annotations
 
 import math
@@ -49,8 +50,11 @@ def zernike_radial(n: int, m: int, rho: torch.Tensor) -> torch.Tensor:
     m = abs(int(m))
     out = torch.zeros_like(rho)
     for k in range((n - m) // 2 + 1):
-        c = ((-1) ** k * math.factorial(n - k)
-             / (math.factorial(k) * math.factorial((n + m) // 2 - k) * math.factorial((n - m) // 2 - k)))
+        c = (
+            (-1) ** k
+            * math.factorial(n - k)
+            / (math.factorial(k) * math.factorial((n + m) // 2 - k) * math.factorial((n - m) // 2 - k))
+        )
         out = out + c * rho ** (n - 2 * k)
     return out
 

@@ -28,6 +28,7 @@ References:
     Angueyra-Aristizábal (2014) PhD thesis, University of Washington; Rieke lab cone model.
     Cottaris, Wandell, Rieke & Brainard (2020) J. Vis. 20(7):17, doi:10.1167/jov.20.7.17.
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
@@ -45,7 +46,8 @@ def _int_pow(x: torch.Tensor, e: float) -> torch.Tensor:
     if e == 4.0:
         x2 = x * x
         return x2 * x2
-    return x ** e
+    return x**e
+
 
 STATE_NAMES = ("opsin", "pde", "calcium", "calcium_slow", "cgmp")
 
@@ -67,7 +69,7 @@ class PhotocurrentParams:
     k_gc: float = 0.5
     gain: float = 10.0
 
-    def replace(self, **kwargs) -> "PhotocurrentParams":
+    def replace(self, **kwargs) -> PhotocurrentParams:
         return replace(self, **kwargs)
 
 
@@ -153,12 +155,13 @@ class BiophysicalRHS(nn.Module):
                 # sign of resid without fractional powers: s^h vs (P g)^h, both sides positive
                 syn = sd / (1 + _int_pow(ca / pd["k_gc"], n_exp))
                 return _int_pow(syn, h_exp) > _int_pow(pde_d, h_exp) * (
-                    pd["beta"] * ca * (1 + ca / pd["c_dark"]) / (qd * pd["k"]))
+                    pd["beta"] * ca * (1 + ca / pd["c_dark"]) / (qd * pd["k"])
+                )
 
             lo = torch.zeros_like(xu)
             hi = torch.full_like(xu, pd["c_dark"])
             hi = torch.where(positive(hi), hi * 1e3, hi)
-            for _ in range(64):                         # [0, 1e3 c_dark] halved 64 times: below float64 resolution
+            for _ in range(64):  # [0, 1e3 c_dark] halved 64 times: below float64 resolution
                 mid = 0.5 * (lo + hi)
                 pos = positive(mid)
                 lo = torch.where(pos, mid, lo)

@@ -9,6 +9,7 @@ exponential integrator (4 substeps) and a symmetric ±δ difference (δ = 10⁻�
 Exact for small contrasts; the error grows with contrast (measured in the tests and the benchmark)
 so a front end can choose it when a scene only needs it.
 """
+
 from __future__ import annotations
 
 import math
@@ -106,9 +107,9 @@ class PhotocurrentLinear(nn.Module):
         if n_bg not in (1, n):
             raise ValueError(f"background_rate has {n_bg} values but rate has {n} cones")
         m = min(T, max(2, int(math.ceil(self.kernel_duration_s / dt)) + 1))
-        kernel = self.impulse_response(dt, m).to(rate.dtype)                 # (n_bg, m)
-        dev = rate - self.background_rate.to(rate.dtype)                       # (B, T, N) broadcasting (N,)
+        kernel = self.impulse_response(dt, m).to(rate.dtype)  # (n_bg, m)
+        dev = rate - self.background_rate.to(rate.dtype)  # (B, T, N) broadcasting (N,)
         size = T + m
-        spec = torch.fft.rfft(dev.transpose(1, 2), n=size) * torch.fft.rfft(kernel, n=size)   # (B, N, F)
-        resp = torch.fft.irfft(spec, n=size)[..., :T]                          # causal: K[0] = 0
+        spec = torch.fft.rfft(dev.transpose(1, 2), n=size) * torch.fft.rfft(kernel, n=size)  # (B, N, F)
+        resp = torch.fft.irfft(spec, n=size)[..., :T]  # causal: K[0] = 0
         return self.steady_current.to(rate.dtype) + resp.transpose(1, 2)

@@ -40,6 +40,7 @@ manifest) is rebuilt once; where the rebuild fails too, or no compiler is found,
 warns (unless ``warn=False``) and returns None, and the layer runs its torch path. Calls release the GIL, so
 cones are split over ``torch.get_num_threads()`` Python threads.
 """
+
 from __future__ import annotations
 
 import atexit
@@ -70,9 +71,9 @@ __all__ = ["KERNEL_VERSION", "ExponentialKernel", "StepConstants", "load_exponen
 KERNEL_VERSION = 5
 
 _SOURCE = Path(__file__).with_name("exponential_kernel.cpp")
-_MIN_CONES_PER_THREAD = 2048   # below this one thread is faster than starting more
+_MIN_CONES_PER_THREAD = 2048  # below this one thread is faster than starting more
 _PRIVATE_MODE = 0o700
-_process_dir: Path | None = None     # the mkdtemp fallback folder of this process, made on first need
+_process_dir: Path | None = None  # the mkdtemp fallback folder of this process, made on first need
 _process_dir_lock = threading.Lock()
 
 
@@ -86,8 +87,9 @@ class StepConstants(ctypes.Structure):
 
 def _constants_layout() -> tuple:
     """``(size, ((name, offset), ...))`` of :class:`StepConstants` as ctypes lays it out."""
-    return ctypes.sizeof(StepConstants), tuple((name, getattr(StepConstants, name).offset)
-                                               for name, _ in StepConstants._fields_)
+    return ctypes.sizeof(StepConstants), tuple(
+        (name, getattr(StepConstants, name).offset) for name, _ in StepConstants._fields_
+    )
 
 
 def kernel_cache_dir() -> Path | None:
@@ -99,7 +101,7 @@ def kernel_cache_dir() -> Path | None:
     if os.environ.get("XDG_CACHE_HOME"):
         return Path(os.environ["XDG_CACHE_HOME"]) / "retinatorch"
     home = os.path.expanduser("~")
-    if home == "~" or not os.path.isabs(home) or home == os.path.sep:    # no HOME and no password entry
+    if home == "~" or not os.path.isabs(home) or home == os.path.sep:  # no HOME and no password entry
         return None
     return Path(home) / ".cache" / "retinatorch"
 
@@ -119,7 +121,7 @@ def _unsafe(path: Path, *, folder: bool) -> str | None:
     if not folder and not stat.S_ISREG(st.st_mode):
         return f"{path} is not a regular file"
     uid = _uid()
-    if uid is None:                      # not POSIX: no owners or mode bits to check
+    if uid is None:  # not POSIX: no owners or mode bits to check
         return None
     if st.st_uid != uid:
         return f"{path} is owned by uid {st.st_uid}, not by this user (uid {uid})"
@@ -141,7 +143,7 @@ def _make_private_dirs(folder: Path) -> None:
             os.mkdir(p, _PRIVATE_MODE)
         except FileExistsError:
             continue
-        os.chmod(p, _PRIVATE_MODE)       # whatever the umask
+        os.chmod(p, _PRIVATE_MODE)  # whatever the umask
 
 
 def _private_process_dir() -> Path:
@@ -161,7 +163,7 @@ def _cache_folder() -> tuple:
         try:
             _make_private_dirs(folder)
         except OSError:
-            folder = None                # e.g. a read-only home: a private temporary folder instead
+            folder = None  # e.g. a read-only home: a private temporary folder instead
     if folder is not None:
         why = _unsafe(folder, folder=True)
         if why is not None:
@@ -188,12 +190,23 @@ def _compiler() -> str | None:
 
 
 def _flags(h_exp: int, n_exp: int) -> list:
-    flags = ["-O3", "-std=c++17", "-ffp-contract=fast", "-fno-trapping-math", "-fPIC", "-shared",
-             f"-DHILL_H={h_exp}", f"-DHILL_N={n_exp}", f"-DRETINATORCH_KERNEL_VERSION={KERNEL_VERSION}"]
+    flags = [
+        "-O3",
+        "-std=c++17",
+        "-ffp-contract=fast",
+        "-fno-trapping-math",
+        "-fPIC",
+        "-shared",
+        f"-DHILL_H={h_exp}",
+        f"-DHILL_N={n_exp}",
+        f"-DRETINATORCH_KERNEL_VERSION={KERNEL_VERSION}",
+    ]
     # -fno-trapping-math lets the compiler if-convert the selects (the loop is branch-free and vectorises);
     # nothing here reads floating-point exception flags. AVX2/FMA only where torch found them on this CPU.
-    if platform.machine().lower() in ("x86_64", "amd64") and \
-            torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
+    if platform.machine().lower() in ("x86_64", "amd64") and torch.backends.cpu.get_cpu_capability() in (
+        "AVX2",
+        "AVX512",
+    ):
         flags += ["-mavx2", "-mfma"]
     return flags
 
@@ -224,20 +237,22 @@ def _build(compiler: str, flags: list, target: Path, manifest: Path, key: str) -
     os.close(fd)
     try:
         try:
-            proc = subprocess.run([compiler, *flags, str(_SOURCE), "-o", tmp], capture_output=True, text=True,
-                                  timeout=300)
+            proc = subprocess.run(
+                [compiler, *flags, str(_SOURCE), "-o", tmp], capture_output=True, text=True, timeout=300
+            )
         except (OSError, subprocess.SubprocessError) as e:
             raise _BuildError(f"{compiler} could not run: {type(e).__name__}: {e}") from None
         if proc.returncode != 0:
             raise _BuildError(f"{compiler} exited with {proc.returncode}: {proc.stderr.strip()[-2000:]}")
-        os.chmod(tmp, _PRIVATE_MODE)     # the linker may have made it group-writable under a lax umask
+        os.chmod(tmp, _PRIVATE_MODE)  # the linker may have made it group-writable under a lax umask
         digest = _sha256(Path(tmp))
         os.replace(tmp, target)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
-    _write_atomic(manifest, json.dumps({"kernel_version": KERNEL_VERSION, "sha256": digest, "key": key},
-                                       indent=1).encode())
+    _write_atomic(
+        manifest, json.dumps({"kernel_version": KERNEL_VERSION, "sha256": digest, "key": key}, indent=1).encode()
+    )
 
 
 def _manifest_problem(target: Path, manifest: Path, key: str) -> str | None:
@@ -278,10 +293,19 @@ class ExponentialKernel:
         i64, ptr, f64 = ctypes.c_int64, ctypes.c_void_p, ctypes.c_double
         try:
             version_fn = lib.retinatorch_kernel_version
-            layout_fns = (lib.retinatorch_constants_size, lib.retinatorch_constants_count,
-                          lib.retinatorch_constants_name, lib.retinatorch_constants_offset)
-            fns = {dtype: getattr(lib, name) for dtype, name in ((torch.float64, "retinatorch_exponential_f64"),
-                                                                 (torch.float32, "retinatorch_exponential_f32"))}
+            layout_fns = (
+                lib.retinatorch_constants_size,
+                lib.retinatorch_constants_count,
+                lib.retinatorch_constants_name,
+                lib.retinatorch_constants_offset,
+            )
+            fns = {
+                dtype: getattr(lib, name)
+                for dtype, name in (
+                    (torch.float64, "retinatorch_exponential_f64"),
+                    (torch.float32, "retinatorch_exponential_f32"),
+                )
+            }
         except AttributeError as e:
             raise RuntimeError(f"{self.path} lacks an entry point ({e})") from None
         version_fn.restype = ctypes.c_int
@@ -291,18 +315,19 @@ class ExponentialKernel:
         size_fn.restype = count_fn.restype = offset_fn.restype = i64
         name_fn.restype, name_fn.argtypes, offset_fn.argtypes = ctypes.c_char_p, [i64], [i64]
         count = count_fn()
-        self.constants_layout = (int(size_fn()), tuple(
-            (name_fn(i).decode(), int(offset_fn(i))) for i in range(count)))
+        self.constants_layout = (int(size_fn()), tuple((name_fn(i).decode(), int(offset_fn(i))) for i in range(count)))
         if self.constants_layout != _constants_layout():
-            raise RuntimeError(f"{self.path}: the C++ StepConstants layout {self.constants_layout} differs from "
-                               f"the ctypes one {_constants_layout()}")
+            raise RuntimeError(
+                f"{self.path}: the C++ StepConstants layout {self.constants_layout} differs from "
+                f"the ctypes one {_constants_layout()}"
+            )
         for fn in fns.values():
             fn.argtypes = [i64, i64, ptr, i64, ptr, i64, ptr, i64, ptr, i64, ptr, i64, f64]
             fn.restype = i64
         self._fns = fns
         self._lib = lib
 
-    def __reduce__(self):              # a copy (deepcopy, pickle) loads the library again
+    def __reduce__(self):  # a copy (deepcopy, pickle) loads the library again
         return (ExponentialKernel, (self.path,))
 
     def supports(self, rate: torch.Tensor) -> bool:
@@ -315,23 +340,32 @@ class ExponentialKernel:
         count (name -> value, exactly the names of :class:`StepConstants`)."""
         names = [name for name, _ in StepConstants._fields_]
         if isinstance(constants, Mapping) or len(constants) == 0:
-            raise ValueError("constants must be a non-empty sequence of mappings (one per substep count), got "
-                             f"{type(constants).__name__} of length {len(constants)}")
+            raise ValueError(
+                "constants must be a non-empty sequence of mappings (one per substep count), got "
+                f"{type(constants).__name__} of length {len(constants)}"
+            )
         packed = (StepConstants * len(constants))()
         for i, values in enumerate(constants):
             if not isinstance(values, Mapping):
                 raise TypeError(f"constants[{i}] must be a mapping of name -> value, got {type(values).__name__}")
             missing, extra = sorted(set(names) - set(values)), sorted(set(values) - set(names))
             if missing or extra:
-                raise ValueError(f"constants[{i}] must have exactly the fields {names}, got missing {missing} "
-                                 f"and unknown {extra}")
+                raise ValueError(
+                    f"constants[{i}] must have exactly the fields {names}, got missing {missing} and unknown {extra}"
+                )
             for name in names:
                 setattr(packed[i], name, float(values[name]))
         return packed
 
-    def integrate(self, state: torch.Tensor, rate_t: torch.Tensor, out: torch.Tensor,
-                  constants: Sequence[Mapping[str, float]], max_change: float | None,
-                  threads: int | None = None) -> int:
+    def integrate(
+        self,
+        state: torch.Tensor,
+        rate_t: torch.Tensor,
+        out: torch.Tensor,
+        constants: Sequence[Mapping[str, float]],
+        max_change: float | None,
+        threads: int | None = None,
+    ) -> int:
         """Advance ``state (6, N)`` (r, P, Ca, Ca_slow, g, u; updated in place) through the ``T - 1`` steps of
         ``rate_t (T, N)`` (row ``k`` holds on step ``k``), writing the currents after each step to
         ``out[1:] (T, N)``; ``constants`` holds the step constants for 1 .. M substeps, one mapping name ->
@@ -346,16 +380,28 @@ class ExponentialKernel:
         T, n = rate_t.shape
         for name, t, shape in (("state", state, (6, n)), ("out", out, (T, n))):
             if tuple(t.shape) != shape or t.dtype != rate_t.dtype or t.stride(-1) != 1:
-                raise ValueError(f"{name} must be a {shape} {rate_t.dtype} tensor with unit column stride, got "
-                                 f"{tuple(t.shape)} {t.dtype} strides {t.stride()}")
+                raise ValueError(
+                    f"{name} must be a {shape} {rate_t.dtype} tensor with unit column stride, got "
+                    f"{tuple(t.shape)} {t.dtype} strides {t.stride()}"
+                )
         if rate_t.stride(-1) != 1 and n > 1:
             raise ValueError(f"rate_t must have unit column stride, got strides {rate_t.stride()}")
         packed = self.pack_constants(constants)
         if T < 2 or n == 0:
             return 0
         mc = -1.0 if max_change is None else float(max_change)
-        args = (T - 1, rate_t.data_ptr(), rate_t.stride(0), out.data_ptr(), out.stride(0), state.data_ptr(),
-                state.stride(0), ctypes.addressof(packed), len(packed), mc)
+        args = (
+            T - 1,
+            rate_t.data_ptr(),
+            rate_t.stride(0),
+            out.data_ptr(),
+            out.stride(0),
+            state.data_ptr(),
+            state.stride(0),
+            ctypes.addressof(packed),
+            len(packed),
+            mc,
+        )
         workers = max(1, min(threads or torch.get_num_threads(), n // _MIN_CONES_PER_THREAD))
         if workers == 1:
             return int(fn(0, n, None, *args))
@@ -365,7 +411,7 @@ class ExponentialKernel:
 
         def work():
             try:
-                invalid.append(int(fn(0, n, ctypes.byref(next_block), *args)))   # ctypes releases the GIL
+                invalid.append(int(fn(0, n, ctypes.byref(next_block), *args)))  # ctypes releases the GIL
             except BaseException as e:  # pragma: no cover - ctypes raises only on argument conversion
                 errors.append(e)
 
@@ -392,38 +438,48 @@ def load_exponential_kernel(h_exp: float, n_exp: float, *, warn: bool = True) ->
         cached file refused as unsafe (module docstring) always warns, whatever ``warn``. A cached kernel
         whose manifest, checksum, version, entry points or constants layout do not match is rebuilt once.
     """
+
     def fail(why):
         if warn:
-            warnings.warn(f"the native photocurrent kernel is unavailable ({why}); using the torch path",
-                          RuntimeWarning, stacklevel=3)
+            warnings.warn(
+                f"the native photocurrent kernel is unavailable ({why}); using the torch path",
+                RuntimeWarning,
+                stacklevel=3,
+            )
         return None
 
     def refuse(why):
-        warnings.warn(f"the native photocurrent kernel's cache is refused ({why}); using the torch path. The "
-                      "cache must be a folder and files of yours, not symbolic links, not writable by group or "
-                      "others (chmod go-w), or set RETINATORCH_CACHE_DIR to such a folder", RuntimeWarning,
-                      stacklevel=3)
+        warnings.warn(
+            f"the native photocurrent kernel's cache is refused ({why}); using the torch path. The "
+            "cache must be a folder and files of yours, not symbolic links, not writable by group or "
+            "others (chmod go-w), or set RETINATORCH_CACHE_DIR to such a folder",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return None
 
     if not (float(h_exp).is_integer() and float(n_exp).is_integer() and 1 <= h_exp <= 8 and 1 <= n_exp <= 8):
         return fail(f"the Hill exponents must be integers in 1..8, got h={h_exp}, n={n_exp}")
     compiler = _compiler()
     if compiler is None:
-        where = f"CXX={os.environ['CXX']!r} is not an executable" if os.environ.get("CXX") else \
-            "install g++ or clang++, or set CXX"
+        where = (
+            f"CXX={os.environ['CXX']!r} is not an executable"
+            if os.environ.get("CXX")
+            else "install g++ or clang++, or set CXX"
+        )
         return fail(f"no C++ compiler found: {where}")
     flags = _flags(int(h_exp), int(n_exp))
     key = hashlib.sha256("\0".join([_SOURCE.read_text(), compiler, *flags]).encode()).hexdigest()[:20]
     try:
         folder, why = _cache_folder()
-    except OSError as e:                      # not even a private temporary folder
+    except OSError as e:  # not even a private temporary folder
         return fail(f"no cache folder: {type(e).__name__}: {e}")
     if folder is None:
         return refuse(why)
     target = folder / f"photocurrent_exponential_{key}.so"
     manifest = target.with_suffix(".json")
     problem, loaded = None, False
-    for attempt in range(2):      # the cached kernel, else (missing, stale or corrupt) one rebuild
+    for attempt in range(2):  # the cached kernel, else (missing, stale or corrupt) one rebuild
         try:
             for path in (target, manifest):
                 if os.path.lexists(path):
@@ -432,7 +488,7 @@ def load_exponential_kernel(h_exp: float, n_exp: float, *, warn: bool = True) ->
                         return refuse(why)
             if attempt or not os.path.lexists(target):
                 _build(compiler, flags, target, manifest, key)
-            problem = _manifest_problem(target, manifest, key)     # before the file is mapped
+            problem = _manifest_problem(target, manifest, key)  # before the file is mapped
             if problem is None:
                 alias, loaded = loaded, True
                 return ExponentialKernel(target, _alias=alias)

@@ -15,6 +15,7 @@ References:
     Angueyra & Rieke (2013) Origin and effect of phototransduction noise in primate cone
     photoreceptors. Nat. Neurosci. 16, 1692, doi:10.1038/nn.3534.
 """
+
 from __future__ import annotations
 
 import torch
@@ -33,13 +34,16 @@ def noise_psd_pa2_per_hz(frequency_hz) -> torch.Tensor:
     return sum(a / (1 + (f / fc) ** 2) ** n for a, fc, n in LORENTZ_TERMS)
 
 
-def photocurrent_noise(shape, *, dt_s: float, generator: torch.Generator | None = None, dtype=torch.float64,
-                       device=None, time_dim: int = 1) -> torch.Tensor:
+def photocurrent_noise(
+    shape, *, dt_s: float, generator: torch.Generator | None = None, dtype=torch.float64, device=None, time_dim: int = 1
+) -> torch.Tensor:
     """Noise samples (pA) of ``shape`` along ``time_dim`` (e.g. ``(B, T, N)``), spaced ``dt_s``."""
     dt = _checks.check_positive_scalar(dt_s, "dt_s")
     shape = tuple(int(s) for s in shape)
     t = shape[time_dim]
-    w = torch.randn(shape, generator=generator, dtype=torch.float64).to(device=device)
+    # drawn where the generator lives (the output's device without one), then moved to the output's device
+    draw_device = generator.device if generator is not None else device
+    w = torch.randn(shape, generator=generator, dtype=torch.float64, device=draw_device).to(device=device)
     f = torch.fft.rfftfreq(t, d=dt).to(device=device)
     gain = torch.sqrt(noise_psd_pa2_per_hz(f) / (2 * dt))
     view = [1] * len(shape)
@@ -48,9 +52,11 @@ def photocurrent_noise(shape, *, dt_s: float, generator: torch.Generator | None 
     return torch.fft.irfft(spec, n=t, dim=time_dim).to(dtype)
 
 
-def add_photocurrent_noise(current: torch.Tensor, *, dt_s: float, generator: torch.Generator | None = None,
-                           time_dim: int = 1) -> torch.Tensor:
+def add_photocurrent_noise(
+    current: torch.Tensor, *, dt_s: float, generator: torch.Generator | None = None, time_dim: int = 1
+) -> torch.Tensor:
     """``current + noise`` (ISETBio ``osAddNoise``); ``current`` ``(B, T, N)`` pA."""
     _checks.check_tensor(current, "current")
-    return current + photocurrent_noise(current.shape, dt_s=dt_s, generator=generator, dtype=current.dtype,
-                                        device=current.device, time_dim=time_dim)
+    return current + photocurrent_noise(
+        current.shape, dt_s=dt_s, generator=generator, dtype=current.dtype, device=current.device, time_dim=time_dim
+    )

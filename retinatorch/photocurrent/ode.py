@@ -41,6 +41,7 @@ within 0.5% of the dark current of LSODA).
 ``torch.compile``, otherwise eager, each fallback with a warning. It combines with ``backend="auto"`` (the
 default) or ``"compile"`` only; with ``"eager"`` or ``"native"`` it raises.
 """
+
 from __future__ import annotations
 
 import math
@@ -118,8 +119,9 @@ def resolve_params(params) -> PhotocurrentParams:
         return params
     if isinstance(params, str) and params in PRESETS:
         return PRESETS[params]
-    raise ValueError(f"params must be 'foveal', 'peripheral', a PhotocurrentParams or a defaults dataclass, "
-                     f"got {params!r}")
+    raise ValueError(
+        f"params must be 'foveal', 'peripheral', a PhotocurrentParams or a defaults dataclass, got {params!r}"
+    )
 
 
 def check_rate(rate, name: str = "rate", *, values: bool = True) -> torch.Tensor:
@@ -188,10 +190,21 @@ class PhotocurrentODE(nn.Module):
         'eager'
     """
 
-    def __init__(self, params=None, *, method: str | None = None, rtol: float | None = None,
-                 atol: float | None = None, adjoint: bool | None = None, learnable=None, substeps: int | None = None,
-                 max_pde_change=FROM_DEFAULTS, backend: str | None = None, compile: bool | None = None,
-                 noise: bool | None = None):
+    def __init__(
+        self,
+        params=None,
+        *,
+        method: str | None = None,
+        rtol: float | None = None,
+        atol: float | None = None,
+        adjoint: bool | None = None,
+        learnable=None,
+        substeps: int | None = None,
+        max_pde_change=FROM_DEFAULTS,
+        backend: str | None = None,
+        compile: bool | None = None,
+        noise: bool | None = None,
+    ):
         super().__init__()
         defaults = params if isinstance(params, PhotocurrentODEDefaults) else DEFAULTS
 
@@ -204,8 +217,10 @@ class PhotocurrentODE(nn.Module):
             raise ValueError(f"method must be 'exponential' or one of {list(TORCHDIFFEQ_METHODS)}, got {method!r}")
         adjoint = bool(pick(adjoint, "adjoint"))
         if adjoint and method == "exponential":
-            raise ValueError("adjoint=True needs a torchdiffeq method (e.g. method='rk4' or 'dopri5'); the "
-                             "exponential method backpropagates directly")
+            raise ValueError(
+                "adjoint=True needs a torchdiffeq method (e.g. method='rk4' or 'dopri5'); the "
+                "exponential method backpropagates directly"
+            )
         self.method = method
         self.rtol = _checks.check_positive_scalar(pick(rtol, "rtol"), "rtol")
         self.atol = _checks.check_positive_scalar(pick(atol, "atol"), "atol")
@@ -218,8 +233,9 @@ class PhotocurrentODE(nn.Module):
         self.substeps = int(substeps)
         if max_pde_change is FROM_DEFAULTS:
             max_pde_change = defaults.max_pde_change
-        self.max_pde_change = None if max_pde_change is None else _checks.check_positive_scalar(
-            max_pde_change, "max_pde_change")
+        self.max_pde_change = (
+            None if max_pde_change is None else _checks.check_positive_scalar(max_pde_change, "max_pde_change")
+        )
         self.noise = bool(pick(noise, "noise"))
         self.rhs = BiophysicalRHS(initial, learnable=tuple(pick(learnable, "learnable")))
         self._derived = DerivedCache()
@@ -230,20 +246,29 @@ class PhotocurrentODE(nn.Module):
         _checks.check_choice(backend, "backend", BACKENDS)
         legacy = bool(pick(compile, "compile"))
         if legacy:
-            warnings.warn("PhotocurrentODE(compile=True) is deprecated: pass backend='auto' (the C++ kernel for "
-                          "CPU inference, else eager), 'native' or 'compile'", DeprecationWarning, stacklevel=2)
+            warnings.warn(
+                "PhotocurrentODE(compile=True) is deprecated: pass backend='auto' (the C++ kernel for "
+                "CPU inference, else eager), 'native' or 'compile'",
+                DeprecationWarning,
+                stacklevel=2,
+            )
             if backend not in ("auto", "compile"):
-                raise ValueError(f"compile=True (deprecated) conflicts with backend={backend!r}: pass backend= "
-                                 "alone")
+                raise ValueError(f"compile=True (deprecated) conflicts with backend={backend!r}: pass backend= alone")
         if method != "exponential" and backend not in ("auto", "eager"):
-            raise ValueError(f"backend={backend!r} needs method='exponential' (only the exponential method has "
-                             f"compiled and native backends); method={method!r} takes backend='auto' or 'eager'")
+            raise ValueError(
+                f"backend={backend!r} needs method='exponential' (only the exponential method has "
+                f"compiled and native backends); method={method!r} takes backend='auto' or 'eager'"
+            )
         if backend == "native" and not _integer_exponents(self.params):
-            raise ValueError("backend='native' compiles integer Hill exponents in 1..8, got "
-                             f"h={self.params.h}, n={self.params.n}: use backend='compile' or 'eager'")
+            raise ValueError(
+                "backend='native' compiles integer Hill exponents in 1..8, got "
+                f"h={self.params.h}, n={self.params.n}: use backend='compile' or 'eager'"
+            )
         if backend == "native" and self.substeps != 1:
-            raise ValueError(f"backend='native' runs one substep per input step, got substeps={self.substeps}: "
-                             "use backend='compile' or 'eager'")
+            raise ValueError(
+                f"backend='native' runs one substep per input step, got substeps={self.substeps}: "
+                "use backend='compile' or 'eager'"
+            )
         self.backend = backend
         #: deprecated ``compile=True`` (exponential method, backend "auto"): kernel, else torch.compile, else eager
         self._legacy_compile = legacy and backend == "auto" and method == "exponential"
@@ -252,23 +277,24 @@ class PhotocurrentODE(nn.Module):
 
     def _reset_runtime(self) -> None:
         """Forget what is built at run time (the kernel, the compiled functions, a compile failure)."""
-        self._native = None            # the loaded kernel (an ExponentialKernel), once tried
+        self._native = None  # the loaded kernel (an ExponentialKernel), once tried
         self._native_tried = False
-        self._compiled_chunk = None    # torch.compile'd solvers._chunk and _step (onset redo steps)
+        self._compiled_chunk = None  # torch.compile'd solvers._chunk and _step (onset redo steps)
         self._compiled_step = None
         self._compile_failed = False
 
     def __getstate__(self):
         # copies (deepcopy, pickle) rebuild the kernel and compiled functions on first use
         state = self.__dict__.copy()
-        state.update(_native=None, _native_tried=False, _compiled_chunk=None, _compiled_step=None,
-                     _compile_failed=False)
+        state.update(
+            _native=None, _native_tried=False, _compiled_chunk=None, _compiled_step=None, _compile_failed=False
+        )
         return state
 
     def _kernel(self, warn: bool):
         """The C++ kernel, built and loaded on first need (once per layer; None where it cannot be)."""
         exponents = (self.params.h, self.params.n)
-        if self._native_tried != exponents:     # the kernel is compiled for the Hill exponents: follow them
+        if self._native_tried != exponents:  # the kernel is compiled for the Hill exponents: follow them
             self._native_tried = exponents
             self._native = load_exponential_kernel(*exponents, warn=warn)
         return self._native
@@ -278,8 +304,11 @@ class PhotocurrentODE(nn.Module):
         """The biophysical parameters this layer holds now (its ``rhs`` buffers and parameters, so they follow
         ``load_state_dict``, in-place edits and training)."""
         tensors = tuple(getattr(self.rhs, name) for name in PARAM_NAMES)
-        return self._derived.get("params", tensors, lambda: PhotocurrentParams(
-            **{name: float(t.detach()) for name, t in zip(PARAM_NAMES, tensors)}))
+        return self._derived.get(
+            "params",
+            tensors,
+            lambda: PhotocurrentParams(**{name: float(t.detach()) for name, t in zip(PARAM_NAMES, tensors)}),
+        )
 
     def _native_refusal(self, rate: torch.Tensor, needs_grad: bool) -> str | None:
         """Why the kernel cannot serve a call on ``rate`` ("this call ..."), or None."""
@@ -314,8 +343,9 @@ class PhotocurrentODE(nn.Module):
         if self.method != "exponential":
             return "eager"
         if needs_grad is None:
-            needs_grad = torch.is_grad_enabled() and (rate.requires_grad or
-                                                      any(p.requires_grad for p in self.parameters()))
+            needs_grad = torch.is_grad_enabled() and (
+                rate.requires_grad or any(p.requires_grad for p in self.parameters())
+            )
         refusal = self._native_refusal(rate, needs_grad)
         if self.backend == "eager":
             return "eager"
@@ -323,10 +353,12 @@ class PhotocurrentODE(nn.Module):
             return "eager" if self._compile_failed else "compile"
         if self.backend == "native":
             if refusal is not None:
-                raise ValueError(f"backend='native' serves CPU inference in float32/float64 with one substep; "
-                                 f"{refusal}: use backend='compile' or 'eager' (or 'auto', which picks)")
+                raise ValueError(
+                    f"backend='native' serves CPU inference in float32/float64 with one substep; "
+                    f"{refusal}: use backend='compile' or 'eager' (or 'auto', which picks)"
+                )
             return "native" if self._kernel(warn=True) is not None else "eager"
-        if self._legacy_compile:       # compile=True: kernel, else torch.compile, else eager (with warnings)
+        if self._legacy_compile:  # compile=True: kernel, else torch.compile, else eager (with warnings)
             if refusal is None and self._kernel(warn=True) is not None:
                 return "native"
             return "eager" if self._compile_failed else "compile"
@@ -346,10 +378,11 @@ class PhotocurrentODE(nn.Module):
     def dark_current_pa(self) -> float:
         """−k g_dark^h / 2 (pA)."""
         p = self.params
-        return -p.k * p.g_dark ** p.h / 2
+        return -p.k * p.g_dark**p.h / 2
 
-    def forward(self, rate: torch.Tensor, *, dt_s: float, initial="steady",
-                generator: torch.Generator | None = None) -> torch.Tensor:
+    def forward(
+        self, rate: torch.Tensor, *, dt_s: float, initial="steady", generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """Currents for isomerisation rates ``rate`` (R*/s) held over steps of ``dt_s`` seconds.
 
         Args:
@@ -363,13 +396,15 @@ class PhotocurrentODE(nn.Module):
         """
         check_rate(rate, values=False)
         needs_grad = torch.is_grad_enabled() and (
-            rate.requires_grad or (isinstance(initial, torch.Tensor) and initial.requires_grad)
-            or any(p.requires_grad for p in self.parameters()))
+            rate.requires_grad
+            or (isinstance(initial, torch.Tensor) and initial.requires_grad)
+            or any(p.requires_grad for p in self.parameters())
+        )
         backend = self.resolve_backend(rate, needs_grad=needs_grad)
         native = backend == "native"
         # the native kernel checks the rates' values inside its loop (one pass over the input fewer)
         if native:
-            _checks.check_finite_within(rate[:, 0], "rate", 0.0)    # the first step sets the initial state
+            _checks.check_finite_within(rate[:, 0], "rate", 0.0)  # the first step sets the initial state
         else:
             _checks.check_finite_within(rate, "rate", 0.0)
         dt = _checks.check_positive_scalar(dt_s, "dt_s")
@@ -378,7 +413,7 @@ class PhotocurrentODE(nn.Module):
             _checks.check_choice(initial, "initial", ("steady", "dark"))
             if initial == "steady":
                 state0 = self.rhs.steady_state(rate[:, 0])
-            else:                               # one dark state, shared by every cone
+            else:  # one dark state, shared by every cone
                 state0 = self.rhs.steady_state(rate.new_zeros(1, 1)).expand(b, n, 5)
         else:
             state0 = _checks.check_tensor(initial, "initial")
@@ -394,34 +429,48 @@ class PhotocurrentODE(nn.Module):
                     self._compiled_chunk = torch.compile(_chunk, dynamic=False)
                     self._compiled_step = torch.compile(_step, dynamic=False)
                 try:
-                    out = exponential_integrate(self.rhs, state0, rate, dt, chunk_fn=self._compiled_chunk,
-                                                step_fn=self._compiled_step, **kw)
+                    out = exponential_integrate(
+                        self.rhs, state0, rate, dt, chunk_fn=self._compiled_chunk, step_fn=self._compiled_step, **kw
+                    )
                 except ValueError:
                     raise
                 except Exception as e:  # compilation needs a C++ toolchain; eager mode gives the same result
-                    self._compile_failed = True         # not retried on later calls
-                    warnings.warn(f"torch.compile failed ({type(e).__name__}: {e}); running eagerly from now on",
-                                  RuntimeWarning, stacklevel=2)
+                    self._compile_failed = True  # not retried on later calls
+                    warnings.warn(
+                        f"torch.compile failed ({type(e).__name__}: {e}); running eagerly from now on",
+                        RuntimeWarning,
+                        stacklevel=2,
+                    )
                     backend = "eager"
             if backend == "native":
-                out = exponential_integrate(self.rhs, state0, rate, dt, native=self._native, check_rates=True,
-                                            **kw)
+                out = exponential_integrate(self.rhs, state0, rate, dt, native=self._native, check_rates=True, **kw)
             elif out is None:
                 out = exponential_integrate(self.rhs, state0, rate, dt, **kw)
         else:
-            out = torchdiffeq_integrate(self.rhs, state0, rate.transpose(1, 2), dt, method=self.method,
-                                        rtol=self.rtol, atol=self.atol, adjoint=self.adjoint).transpose(1, 2)
+            out = torchdiffeq_integrate(
+                self.rhs,
+                state0,
+                rate.transpose(1, 2),
+                dt,
+                method=self.method,
+                rtol=self.rtol,
+                atol=self.atol,
+                adjoint=self.adjoint,
+            ).transpose(1, 2)
         self.backend_in_use = backend
         # the exponential scheme carries a non-finite value forward to the last step (every update is a
         # combination of the previous state), so its last row is checked; other methods are checked whole
         checked = out[:, -1] if self.method == "exponential" else out
         if not _checks._all_finite(checked):
-            raise ValueError(f"method {self.method!r} diverged (non-finite current) at dt_s={dt:g} for rates up to "
-                             f"{float(rate.max()):.3g} R*/s: the model is stiff in bright light (explicit steps are "
-                             "unstable above ~1e-4 s at 1e6 R*/s); use method='exponential' or a smaller step")
+            raise ValueError(
+                f"method {self.method!r} diverged (non-finite current) at dt_s={dt:g} for rates up to "
+                f"{float(rate.max()):.3g} R*/s: the model is stiff in bright light (explicit steps are "
+                "unstable above ~1e-4 s at 1e6 R*/s); use method='exponential' or a smaller step"
+            )
         if self.noise:
-            out = out + photocurrent_noise(out.shape, dt_s=dt, generator=generator, dtype=out.dtype,
-                                           device=out.device, time_dim=1)
+            out = out + photocurrent_noise(
+                out.shape, dt_s=dt, generator=generator, dtype=out.dtype, device=out.device, time_dim=1
+            )
         return out
 
     def extra_repr(self) -> str:

@@ -26,6 +26,7 @@ produces NaN: at 10⁸ R*/s the cGMP decay factor underflows to 0 and g relaxes 
 References:
     Hochbruck & Ostermann (2010) Exponential integrators. Acta Numer. 19, 209, doi:10.1017/S0962492910000048.
 """
+
 from __future__ import annotations
 
 import math
@@ -37,8 +38,18 @@ from .biophys import BiophysicalRHS, _int_pow as _ipow
 
 __all__ = ["exponential_integrate", "torchdiffeq_integrate", "TORCHDIFFEQ_METHODS"]
 
-TORCHDIFFEQ_METHODS = ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun", "euler", "midpoint", "rk4",
-                       "explicit_adams", "implicit_adams")
+TORCHDIFFEQ_METHODS = (
+    "dopri5",
+    "dopri8",
+    "bosh3",
+    "fehlberg2",
+    "adaptive_heun",
+    "euler",
+    "midpoint",
+    "rk4",
+    "explicit_adams",
+    "implicit_adams",
+)
 
 
 def _linear_pair_coefficients(sigma: float, phi: float, h: float) -> tuple:
@@ -46,7 +57,7 @@ def _linear_pair_coefficients(sigma: float, phi: float, h: float) -> tuple:
     es, ef = math.exp(-sigma * h), math.exp(-phi * h)
     if abs(phi - sigma) * h < 1e-6:
         cross = h * ef
-        cross_int = (1 - ef * (1 + phi * h)) / phi ** 2
+        cross_int = (1 - ef * (1 + phi * h)) / phi**2
     else:
         cross = (es - ef) / (phi - sigma)
         cross_int = ((1 - es) / sigma - (1 - ef) / phi) / (phi - sigma)
@@ -55,8 +66,28 @@ def _linear_pair_coefficients(sigma: float, phi: float, h: float) -> tuple:
 
 #: The names of the step constants (:func:`_step_constants`); the torch path unpacks them from a tensor in this
 #: order, the C++ kernel takes them by name (:class:`retinatorch.photocurrent.native.StepConstants`).
-_CONSTANTS = ("r_es", "r_x", "p_ef", "p_r", "p_x", "p_0", "i_p", "i_r", "i_x", "i_0", "s_max_h", "inv_kgc",
-              "inv_cd", "ca_e_h", "ca_u_h", "ca_e", "ca_u", "cs_e", "cs_1me", "k")
+_CONSTANTS = (
+    "r_es",
+    "r_x",
+    "p_ef",
+    "p_r",
+    "p_x",
+    "p_0",
+    "i_p",
+    "i_r",
+    "i_x",
+    "i_0",
+    "s_max_h",
+    "inv_kgc",
+    "inv_cd",
+    "ca_e_h",
+    "ca_u_h",
+    "ca_e",
+    "ca_u",
+    "cs_e",
+    "cs_1me",
+    "k",
+)
 
 
 def _advance(r, pde, ca, cs, g, u, x, c, h_exp: float, n: float):
@@ -68,9 +99,29 @@ def _advance(r, pde, ca, cs, g, u, x, c, h_exp: float, n: float):
     half step (from the influx at the start) sets the cGMP synthesis; the calcium influx q k u is averaged
     over the step by the trapezoidal rule. Returns the new state.
     """
-    (r_es, r_x, p_ef, p_r, p_x, p_0, i_p, i_r, i_x, i_0, s_max_h, inv_kgc, inv_cd, ca_e_h, ca_u_h, ca_e, ca_u,
-     cs_e, cs_1me, _k) = c.to(x.dtype).unbind()
-    int_p = x * i_x + i_0 + pde * i_p + r * i_r                # exact ∫ P dt over the step
+    (
+        r_es,
+        r_x,
+        p_ef,
+        p_r,
+        p_x,
+        p_0,
+        i_p,
+        i_r,
+        i_x,
+        i_0,
+        s_max_h,
+        inv_kgc,
+        inv_cd,
+        ca_e_h,
+        ca_u_h,
+        ca_e,
+        ca_u,
+        cs_e,
+        cs_1me,
+        _k,
+    ) = c.to(x.dtype).unbind()
+    int_p = x * i_x + i_0 + pde * i_p + r * i_r  # exact ∫ P dt over the step
     decay = torch.exp(-int_p)
     # (1 - e^{-z})/z: the quotient (its rounding error eps/z multiplies a term of size ~z, so it stays at
     # eps), and 1 - z/2 below 1e-4 (error < z²/6), where 1 - e^{-z} loses all digits in float32
@@ -103,12 +154,12 @@ def _chunk(r, pde, ca, cs, g, u, xs, c, h_exp: float, n_exp: float, max_change: 
     for i in range(xs.shape[0]):
         r, p_new, ca, cs, g, u = _advance(r, pde, ca, cs, g, u, xs[i], c, h_exp, n_exp)
         if max_change is not None:
-            excess = (p_new - pde).abs() - max_change * torch.minimum(p_new, pde)    # per cone: fused
+            excess = (p_new - pde).abs() - max_change * torch.minimum(p_new, pde)  # per cone: fused
             worst = excess if worst is None else torch.maximum(worst, excess)
         pde = p_new
         us.append(u * neg_k)
     currents = torch.stack(us)
-    if out is not None:                 # written in place (no autograd): saves a copy outside the graph
+    if out is not None:  # written in place (no autograd): saves a copy outside the graph
         out.copy_(currents)
         currents = None
     return r, pde, ca, cs, g, u, currents, worst
@@ -119,8 +170,10 @@ def _step_constants(rhs: BiophysicalRHS, steps, *, learned: bool, device=None) -
     value; plain floats, or float64 tensors carrying the gradient of the learned parameters (``learned``)."""
     for x in ("sigma", "phi", "beta", "beta_slow", "h", "n"):
         if isinstance(getattr(rhs, x), torch.nn.Parameter):
-            raise ValueError("the exponential method precomputes decay factors from sigma, phi, beta and "
-                             "beta_slow and fixes the exponents h and n: learn those with a torchdiffeq method")
+            raise ValueError(
+                "the exponential method precomputes decay factors from sigma, phi, beta and "
+                "beta_slow and fixes the exponents h and n: learn those with a torchdiffeq method"
+            )
     f64 = torch.empty((), dtype=torch.float64, device=device)
     scalar = (lambda t: t) if learned else float
     val = lambda name: scalar(rhs.p(name, f64))  # noqa: E731
@@ -135,13 +188,30 @@ def _step_constants(rhs: BiophysicalRHS, steps, *, learned: bool, device=None) -
         # ∫P = P_inf (h - omf) + P omf + (R - R_inf) ci,  R_inf = x G/σ, P_inf = (R_inf + η)/φ
         # (every coefficient below is >= 0: (1-ef)/φ >= cross and (h-omf)/φ >= ci)
         eb, eb_h, ebs = math.exp(-beta * step), math.exp(-beta * step / 2), math.exp(-beta_slow * step)
-        rows.append({
-            "r_es": es, "r_x": gos * (1 - es), "p_ef": ef, "p_r": cross, "p_x": gos * ((1 - ef) / phi - cross),
-            "p_0": eta * (1 - ef) / phi, "i_p": omf, "i_r": ci, "i_x": gos * ((step - omf) / phi - ci),
-            "i_0": eta * (step - omf) / phi, "s_max_h": s_max * step, "inv_kgc": inv_kgc, "inv_cd": inv_cd,
-            "ca_e_h": eb_h, "ca_u_h": qkb * (1 - eb_h), "ca_e": eb, "ca_u": qkb * (1 - eb) / 2, "cs_e": ebs,
-            "cs_1me": 1 - ebs, "k": k,
-        })
+        rows.append(
+            {
+                "r_es": es,
+                "r_x": gos * (1 - es),
+                "p_ef": ef,
+                "p_r": cross,
+                "p_x": gos * ((1 - ef) / phi - cross),
+                "p_0": eta * (1 - ef) / phi,
+                "i_p": omf,
+                "i_r": ci,
+                "i_x": gos * ((step - omf) / phi - ci),
+                "i_0": eta * (step - omf) / phi,
+                "s_max_h": s_max * step,
+                "inv_kgc": inv_kgc,
+                "inv_cd": inv_cd,
+                "ca_e_h": eb_h,
+                "ca_u_h": qkb * (1 - eb_h),
+                "ca_e": eb,
+                "ca_u": qkb * (1 - eb) / 2,
+                "cs_e": ebs,
+                "cs_1me": 1 - ebs,
+                "k": k,
+            }
+        )
     return rows
 
 
@@ -151,20 +221,33 @@ def _constants(rhs: BiophysicalRHS, like: torch.Tensor, h) -> torch.Tensor:
     floats when nothing is learned, so a table of substep constants costs microseconds)."""
     learned = any(p.requires_grad for p in rhs.parameters())
     steps = [h] if isinstance(h, (int, float)) else list(h)
-    rows = [[row[name] for name in _CONSTANTS]
-            for row in _step_constants(rhs, steps, learned=learned, device=like.device)]
+    rows = [
+        [row[name] for name in _CONSTANTS] for row in _step_constants(rhs, steps, learned=learned, device=like.device)
+    ]
     if learned:
-        table = torch.stack([torch.stack([torch.as_tensor(v, dtype=torch.float64, device=like.device)
-                                          for v in row]) for row in rows])
+        table = torch.stack(
+            [torch.stack([torch.as_tensor(v, dtype=torch.float64, device=like.device) for v in row]) for row in rows]
+        )
     else:
         table = torch.tensor(rows, dtype=torch.float64, device=like.device)
     return table[0] if isinstance(h, (int, float)) else table
 
 
-def exponential_integrate(rhs: BiophysicalRHS, state0: torch.Tensor, rate: torch.Tensor, dt_s: float,
-                          substeps: int = 1, step_fn=None, max_pde_change: float | None = 0.1,
-                          max_substeps: int = 16, time_dim: int = -1, chunk_fn=None,
-                          chunk_size: int = 8, native=None, check_rates: bool = False) -> torch.Tensor:
+def exponential_integrate(
+    rhs: BiophysicalRHS,
+    state0: torch.Tensor,
+    rate: torch.Tensor,
+    dt_s: float,
+    substeps: int = 1,
+    step_fn=None,
+    max_pde_change: float | None = 0.1,
+    max_substeps: int = 16,
+    time_dim: int = -1,
+    chunk_fn=None,
+    chunk_size: int = 8,
+    native=None,
+    check_rates: bool = False,
+) -> torch.Tensor:
     """Integrate piecewise-constant rates from ``state0 (..., 5)``; returns currents shaped like ``rate``.
 
     ``rate`` has time along ``time_dim`` (default last); ``out[k]`` along that axis is the current at
@@ -201,37 +284,52 @@ def exponential_integrate(rhs: BiophysicalRHS, state0: torch.Tensor, rate: torch
     out = torch.empty((T,) + u.shape, dtype=u.dtype, device=u.device)
     out[0] = -k_pa * u
     k = 0
-    in_place = not (torch.is_grad_enabled() and (rate.requires_grad or state0.requires_grad or
-                                                 any(p.requires_grad for p in rhs.parameters())))
-    if (native is not None and in_place and substeps == 1 and u.dtype == rate_t.dtype
-            and native.supports(rate_t)):
+    in_place = not (
+        torch.is_grad_enabled()
+        and (rate.requires_grad or state0.requires_grad or any(p.requires_grad for p in rhs.parameters()))
+    )
+    if native is not None and in_place and substeps == 1 and u.dtype == rate_t.dtype and native.supports(rate_t):
         m = 1 if max_pde_change is None else max(1, int(max_substeps))
         # by name: one dict per substep count 1 .. m (no gradient here, so plain floats)
         constants = _step_constants(rhs, [dt_s / j for j in range(1, m + 1)], learned=False)
         state = torch.stack([r, pde, ca, cs, g, u])
         invalid = native.integrate(state, rate_t, out, constants, max_pde_change)
         if check_rates and (invalid or (T and not _checks._all_finite_within(rate_t[-1], 0.0))):
-            _checks.check_finite_within(rate, "rate", 0.0)     # raises, naming the offending values
+            _checks.check_finite_within(rate, "rate", 0.0)  # raises, naming the offending values
         return out.reshape((T,) + tuple(lead)).movedim(0, time_dim)
     if check_rates:
         _checks.check_finite_within(rate, "rate", 0.0)
     while k < T - 1:
         if chunk_fn is not None and substeps == 1 and k + chunk_size <= T - 1:
-            target = out[k + 1:k + 1 + chunk_size] if in_place else None
-            *state, currents, worst = chunk_fn(r, pde, ca, cs, g, u, rate_t[k:k + chunk_size], c, h_exp, n_exp,
-                                               max_pde_change, target)
+            target = out[k + 1 : k + 1 + chunk_size] if in_place else None
+            *state, currents, worst = chunk_fn(
+                r, pde, ca, cs, g, u, rate_t[k : k + chunk_size], c, h_exp, n_exp, max_pde_change, target
+            )
             if max_pde_change is None or float(worst.detach().amax()) <= 0:
                 r, pde, ca, cs, g, u = state
                 if not in_place:
-                    out[k + 1:k + 1 + chunk_size] = currents
+                    out[k + 1 : k + 1 + chunk_size] = currents
                 k += chunk_size
                 continue
-            end = k + chunk_size                       # redo this chunk one step at a time
+            end = k + chunk_size  # redo this chunk one step at a time
         else:
             end = k + 1
         while k < end:
-            r, pde, ca, cs, g, u = _one_step(step, (r, pde, ca, cs, g, u), rate_t[k], c, consts, rhs, state0,
-                                             dt_s, substeps, max_pde_change, max_substeps, h_exp, n_exp)
+            r, pde, ca, cs, g, u = _one_step(
+                step,
+                (r, pde, ca, cs, g, u),
+                rate_t[k],
+                c,
+                consts,
+                rhs,
+                state0,
+                dt_s,
+                substeps,
+                max_pde_change,
+                max_substeps,
+                h_exp,
+                n_exp,
+            )
             out[k + 1] = -k_pa * u
             k += 1
     out = out.reshape((T,) + tuple(lead))
@@ -273,8 +371,18 @@ class _Driven(torch.nn.Module):
         return self.rhs.derivatives(state, self.rate[..., k])
 
 
-def torchdiffeq_integrate(rhs: BiophysicalRHS, state0: torch.Tensor, rate: torch.Tensor, dt_s: float, *,
-                          method: str, rtol: float, atol: float, adjoint: bool, options: dict | None = None):
+def torchdiffeq_integrate(
+    rhs: BiophysicalRHS,
+    state0: torch.Tensor,
+    rate: torch.Tensor,
+    dt_s: float,
+    *,
+    method: str,
+    rtol: float,
+    atol: float,
+    adjoint: bool,
+    options: dict | None = None,
+):
     """Integrate with a torchdiffeq method; returns currents ``(..., T)`` at ``k·dt``."""
     import torchdiffeq
 
@@ -283,8 +391,11 @@ def torchdiffeq_integrate(rhs: BiophysicalRHS, state0: torch.Tensor, rate: torch
     func = _Driven(rhs, rate, dt_s)
     opts = dict(options or {})
     if method in ("dopri5", "dopri8", "bosh3", "fehlberg2", "adaptive_heun"):
-        changes = torch.nonzero((rate[..., 1:] != rate[..., :-1]).reshape(-1, T - 1).any(0)).flatten() + 1 \
-            if T > 1 else torch.zeros(0, dtype=torch.long)
+        changes = (
+            torch.nonzero((rate[..., 1:] != rate[..., :-1]).reshape(-1, T - 1).any(0)).flatten() + 1
+            if T > 1
+            else torch.zeros(0, dtype=torch.long)
+        )
         if changes.numel():
             opts.setdefault("jump_t", changes.to(torch.float64) * dt_s)
     elif method in ("euler", "midpoint", "rk4"):

@@ -24,6 +24,7 @@ References:
     Farrell, Catrysse & Wandell (2012) Appl. Opt. 51(4), A80, doi:10.1364/AO.51.000A80.
     IEC 61966-2-1:1999 (sRGB).
 """
+
 from __future__ import annotations
 
 import math
@@ -34,14 +35,20 @@ from torch import nn
 
 from .. import _checks
 from .._cache import DerivedCache
+from ..colorimetry import luminance_cd_m2
 from ..constants import MAX_LUMINOUS_EFFICACY_LM_W, METRES_PER_INCH
 from ..datasets import cie, displays as _displays
 from ..datasets.surfaces import natural_reflectance_basis
-from ..colorimetry import luminance_cd_m2
 from ..spectral import energy_to_quanta, resample_spectra, srgb_decode, wavelength_weights_nm, wavelengths_nm as _grid
 
-__all__ = ["Display", "DisplayToSpectral", "DisplayToSpectralDefaults", "display_to_spectral", "gamma_lookup",
-           "natural_display_negativity"]
+__all__ = [
+    "Display",
+    "DisplayToSpectral",
+    "DisplayToSpectralDefaults",
+    "display_to_spectral",
+    "gamma_lookup",
+    "natural_display_negativity",
+]
 
 NATURAL = "natural"
 
@@ -83,8 +90,9 @@ class Display:
         spd = _checks.as_tensor(self.spd_w_sr_m2_nm, "spd_w_sr_m2_nm", dtype=torch.float64)
         _checks.check_ndim(spd, "spd_w_sr_m2_nm", 2, "(P, K)")
         if spd.shape[1] != wl.numel():
-            raise ValueError(f"spd_w_sr_m2_nm must have shape (P, {wl.numel()}) to match wavelengths_nm, "
-                             f"got {tuple(spd.shape)}")
+            raise ValueError(
+                f"spd_w_sr_m2_nm must have shape (P, {wl.numel()}) to match wavelengths_nm, got {tuple(spd.shape)}"
+            )
         gamma = _checks.as_tensor(self.gamma, "gamma", dtype=torch.float64)
         if gamma.ndim == 1:
             gamma = gamma[:, None].expand(-1, spd.shape[0]).clone()
@@ -94,8 +102,11 @@ class Display:
         for t, n in ((wl, "wavelengths_nm"), (spd, "spd_w_sr_m2_nm"), (gamma, "gamma")):
             _checks.check_finite(t, n)
         _checks.check_range(gamma, "gamma", 0.0, 1.0)
-        ambient = (torch.zeros_like(wl) if self.ambient_w_sr_m2_nm is None else
-                   _checks.as_tensor(self.ambient_w_sr_m2_nm, "ambient_w_sr_m2_nm", dtype=torch.float64))
+        ambient = (
+            torch.zeros_like(wl)
+            if self.ambient_w_sr_m2_nm is None
+            else _checks.as_tensor(self.ambient_w_sr_m2_nm, "ambient_w_sr_m2_nm", dtype=torch.float64)
+        )
         if ambient.shape != wl.shape:
             raise ValueError(f"ambient_w_sr_m2_nm must have shape {tuple(wl.shape)}, got {tuple(ambient.shape)}")
         _checks.check_nonnegative(_checks.check_finite(ambient, "ambient_w_sr_m2_nm"), "ambient_w_sr_m2_nm")
@@ -131,7 +142,7 @@ class Display:
         return _displays.display_names() + [NATURAL]
 
     @classmethod
-    def load(cls, name: str, **kwargs) -> "Display":
+    def load(cls, name: str, **kwargs) -> Display:
         """Load a display by name (see :meth:`available`); ``kwargs`` go to :meth:`natural` for ``"natural"``."""
         if not isinstance(name, str):
             raise TypeError(f"name must be a display name (str), got {type(name).__name__}")
@@ -145,8 +156,15 @@ class Display:
         return cls(**_displays.read_display(name))
 
     @classmethod
-    def natural(cls, *, wavelengths_nm=None, peak_white_cd_m2: float = 100.0, dpi: float = 96.0,
-                viewing_distance_m: float = 0.5, gamma_levels: int = 1024) -> "Display":
+    def natural(
+        cls,
+        *,
+        wavelengths_nm=None,
+        peak_white_cd_m2: float = 100.0,
+        dpi: float = 96.0,
+        viewing_distance_m: float = 0.5,
+        gamma_levels: int = 1024,
+    ) -> Display:
         """The theoretical natural display (module docstring), built on ``wavelengths_nm`` (400–700 nm).
 
         Args:
@@ -154,19 +172,30 @@ class Display:
                 XYZ is exact on this grid, so build it on the grid you compute on.
             peak_white_cd_m2: luminance of sRGB white (1, 1, 1).
         """
-        wl = _grid(400, 700, 1) if wavelengths_nm is None else _checks.as_tensor(
-            wavelengths_nm, "wavelengths_nm", dtype=torch.float64)
+        wl = (
+            _grid(400, 700, 1)
+            if wavelengths_nm is None
+            else _checks.as_tensor(wavelengths_nm, "wavelengths_nm", dtype=torch.float64)
+        )
         peak = _checks.check_positive_scalar(peak_white_cd_m2, "peak_white_cd_m2")
-        b = natural_reflectance_basis(wl, 3) * cie.d65(wl)[:, None]          # (L, 3) energy spectra
-        cmf = cie.cie1931_cmfs(wl)                                            # (L, 3)
+        b = natural_reflectance_basis(wl, 3) * cie.d65(wl)[:, None]  # (L, 3) energy spectra
+        cmf = cie.cie1931_cmfs(wl)  # (L, 3)
         ctb = MAX_LUMINOUS_EFFICACY_LM_W * cmf.T @ (b * wavelength_weights_nm(wl)[:, None])
-        t = torch.linalg.solve(ctb, cie.srgb_rgb_to_xyz_matrix()) * peak     # (3 basis, 3 primaries)
-        spd = (b @ t).T                                                       # (P, L) W/(sr m^2 nm)
+        t = torch.linalg.solve(ctb, cie.srgb_rgb_to_xyz_matrix()) * peak  # (3 basis, 3 primaries)
+        spd = (b @ t).T  # (P, L) W/(sr m^2 nm)
         levels = torch.linspace(0, 1, int(gamma_levels), dtype=torch.float64)
         gamma = srgb_decode(levels)[:, None].expand(-1, 3).clone()
-        return cls(name=NATURAL, wavelengths_nm=wl, spd_w_sr_m2_nm=spd, gamma=gamma, dpi=dpi,
-                   viewing_distance_m=viewing_distance_m, primaries=("R", "G", "B"), srgb_transfer=True,
-                   source="computed: natural reflectance basis x D65, T = (C'B)^-1 S (sRGB)")
+        return cls(
+            name=NATURAL,
+            wavelengths_nm=wl,
+            spd_w_sr_m2_nm=spd,
+            gamma=gamma,
+            dpi=dpi,
+            viewing_distance_m=viewing_distance_m,
+            primaries=("R", "G", "B"),
+            srgb_transfer=True,
+            source="computed: natural reflectance basis x D65, T = (C'B)^-1 S (sRGB)",
+        )
 
 
 def natural_display_negativity(wavelengths_nm=None) -> dict:
@@ -208,7 +237,7 @@ def gamma_lookup(values: torch.Tensor, gamma: torch.Tensor, *, dac_quantization:
         ``(B, P, H, W)`` linear intensities.
     """
     n = gamma.shape[0]
-    g = gamma.to(dtype=values.dtype, device=values.device).T.contiguous()     # (P, N)
+    g = gamma.to(dtype=values.dtype, device=values.device).T.contiguous()  # (P, N)
     b, p, h, w = values.shape
     x = (values * (n - 1)).reshape(b, p, h * w).transpose(0, 1).reshape(p, -1)  # (P, B*H*W)
     i0 = x.detach().floor().clamp(0, n - 2).long()
@@ -226,16 +255,23 @@ def check_digital_image(rgb, n_primaries: int, name: str = "rgb") -> torch.Tenso
     _checks.check_tensor(rgb, name)
     _checks.check_ndim(rgb, name, 4, f"(B, {n_primaries}, H, W)")
     if rgb.shape[1] != n_primaries:
-        raise ValueError(f"{name} must have {n_primaries} channels (one per display primary), "
-                         f"got shape {tuple(rgb.shape)}")
+        raise ValueError(
+            f"{name} must have {n_primaries} channels (one per display primary), got shape {tuple(rgb.shape)}"
+        )
     return _checks.check_finite_within(rgb, name, 0.0, 1.0)
 
 
-def display_to_spectral(rgb: torch.Tensor, spd_quanta: torch.Tensor, gamma: torch.Tensor,
-                        ambient_quanta: torch.Tensor, *, srgb_transfer: bool = False,
-                        dac_quantization: bool = False,
-                        mean_luminance_cd_m2: float | None = None,
-                        wavelengths_nm: torch.Tensor | None = None) -> torch.Tensor:
+def display_to_spectral(
+    rgb: torch.Tensor,
+    spd_quanta: torch.Tensor,
+    gamma: torch.Tensor,
+    ambient_quanta: torch.Tensor,
+    *,
+    srgb_transfer: bool = False,
+    dac_quantization: bool = False,
+    mean_luminance_cd_m2: float | None = None,
+    wavelengths_nm: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Functional form of :class:`DisplayToSpectral` (tables already on the output grid).
 
     Args:
@@ -263,11 +299,13 @@ def display_to_spectral(rgb: torch.Tensor, spd_quanta: torch.Tensor, gamma: torc
         if wavelengths_nm is None:
             raise ValueError("wavelengths_nm is required with mean_luminance_cd_m2")
         target = _checks.check_positive_scalar(mean_luminance_cd_m2, "mean_luminance_cd_m2")
-        mean_y = luminance_cd_m2(radiance, wavelengths_nm).mean(dim=(-2, -1))      # (B,)
+        mean_y = luminance_cd_m2(radiance, wavelengths_nm).mean(dim=(-2, -1))  # (B,)
         if bool((mean_y <= 0).any()):
             bad = torch.nonzero(mean_y <= 0).flatten().tolist()
-            raise ValueError(f"rgb images {bad} have zero mean luminance (black, no ambient): they cannot "
-                             f"be scaled to mean_luminance_cd_m2={target}")
+            raise ValueError(
+                f"rgb images {bad} have zero mean luminance (black, no ambient): they cannot "
+                f"be scaled to mean_luminance_cd_m2={target}"
+            )
         radiance = radiance * (target / mean_y)[:, None, None, None]
     return radiance
 
@@ -315,28 +353,37 @@ class DisplayToSpectral(nn.Module):
         torch.Size([1, 31, 8, 8])
     """
 
-    def __init__(self, display, params: DisplayToSpectralDefaults | None = None, *, wavelengths_nm,
-                 mean_luminance_cd_m2: float | None = None, dac_quantization: bool | None = None,
-                 clip_negative: bool | None = None):
+    def __init__(
+        self,
+        display,
+        params: DisplayToSpectralDefaults | None = None,
+        *,
+        wavelengths_nm,
+        mean_luminance_cd_m2: float | None = None,
+        dac_quantization: bool | None = None,
+        clip_negative: bool | None = None,
+    ):
         super().__init__()
-        if params is None:
-            params = DEFAULTS
-        if not isinstance(params, DisplayToSpectralDefaults):
-            raise TypeError(f"params must be a DisplayToSpectralDefaults or None, got {type(params).__name__}")
-        if mean_luminance_cd_m2 is None:
-            mean_luminance_cd_m2 = params.mean_luminance_cd_m2
-        dac_quantization = params.dac_quantization if dac_quantization is None else dac_quantization
-        clip_negative = params.clip_negative if clip_negative is None else clip_negative
+        params, v = _checks.resolve_defaults(
+            params,
+            DisplayToSpectralDefaults,
+            mean_luminance_cd_m2=mean_luminance_cd_m2,
+            dac_quantization=dac_quantization,
+            clip_negative=clip_negative,
+        )
+        mean_luminance_cd_m2, dac_quantization, clip_negative = v.values()
         self.params = params
         wl = _checks.as_tensor(wavelengths_nm, "wavelengths_nm", dtype=torch.float64)
         if isinstance(display, str):
-            display = (Display.natural(wavelengths_nm=wl) if display == NATURAL else Display.load(display))
+            display = Display.natural(wavelengths_nm=wl) if display == NATURAL else Display.load(display)
         if not isinstance(display, Display):
             raise TypeError(f"display must be a Display or a display name, got {type(display).__name__}")
         lo, hi = float(display.wavelengths_nm[0]), float(display.wavelengths_nm[-1])
         if float(wl.min()) < lo - 1e-6 or float(wl.max()) > hi + 1e-6:
-            raise ValueError(f"wavelengths_nm must lie inside display {display.name!r}'s data [{lo:g}, {hi:g}] nm, "
-                             f"got [{float(wl.min()):g}, {float(wl.max()):g}] nm")
+            raise ValueError(
+                f"wavelengths_nm must lie inside display {display.name!r}'s data [{lo:g}, {hi:g}] nm, "
+                f"got [{float(wl.min()):g}, {float(wl.max()):g}] nm"
+            )
         if mean_luminance_cd_m2 is not None:
             mean_luminance_cd_m2 = _checks.check_positive_scalar(mean_luminance_cd_m2, "mean_luminance_cd_m2")
         self.display = display
@@ -382,8 +429,11 @@ class DisplayToSpectral(nn.Module):
         False only with ``clip_negative`` on primaries or ambient that go negative somewhere."""
         if not self.clip_negative:
             return True
-        return self._derived.get("nonnegative", (self.spd_quanta, self.ambient_quanta), lambda: bool(
-            (self.spd_quanta >= 0).all() and (self.ambient_quanta >= 0).all()))
+        return self._derived.get(
+            "nonnegative",
+            (self.spd_quanta, self.ambient_quanta),
+            lambda: bool((self.spd_quanta >= 0).all() and (self.ambient_quanta >= 0).all()),
+        )
 
     def linear_intensities(self, rgb: torch.Tensor) -> torch.Tensor:
         """The gamma stage alone: ``(B, P, H, W)`` digital -> linear primary intensities."""
@@ -395,9 +445,11 @@ class DisplayToSpectral(nn.Module):
     def primary_luminances_cd_m2(self) -> tuple:
         """``(Y_k (P,), Y_ambient ())``: luminance of each primary at full drive and of the ambient, cd/m²
         (float64, on the buffers' device; kept until a buffer changes)."""
+
         def build():
             wl = self.wavelengths_nm
             return (luminance_cd_m2(self.spd_quanta, wl, dim=-1), luminance_cd_m2(self.ambient_quanta, wl, dim=0))
+
         return self._derived.get("luminance", (self.spd_quanta, self.ambient_quanta, self.wavelengths_nm), build)
 
     def luminance_scale(self, linear: torch.Tensor) -> torch.Tensor | None:
@@ -420,8 +472,10 @@ class DisplayToSpectral(nn.Module):
         mean_y = (linear.mean(dim=(-2, -1)) * prim_y).sum(-1) + amb_y.to(device=linear.device, dtype=linear.dtype)
         if _checks.input_checks_enabled() and bool((mean_y <= 0).any()):
             bad = torch.nonzero(mean_y <= 0).flatten().tolist()
-            raise ValueError(f"rgb images {bad} have zero mean luminance (black, no ambient): they cannot be "
-                             f"scaled to mean_luminance_cd_m2={self.mean_luminance_cd_m2}")
+            raise ValueError(
+                f"rgb images {bad} have zero mean luminance (black, no ambient): they cannot be "
+                f"scaled to mean_luminance_cd_m2={self.mean_luminance_cd_m2}"
+            )
         return self.mean_luminance_cd_m2 / mean_y
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
@@ -436,5 +490,7 @@ class DisplayToSpectral(nn.Module):
         return out.clamp(min=0) if self.clip_negative else out
 
     def extra_repr(self) -> str:
-        return (f"display={self.display.name!r}, L={self.wavelengths_nm.numel()}, "
-                f"mean_luminance_cd_m2={self.mean_luminance_cd_m2}, dac_quantization={self.dac_quantization}")
+        return (
+            f"display={self.display.name!r}, L={self.wavelengths_nm.numel()}, "
+            f"mean_luminance_cd_m2={self.mean_luminance_cd_m2}, dac_quantization={self.dac_quantization}"
+        )

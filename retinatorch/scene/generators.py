@@ -13,6 +13,7 @@ References:
     Lee, Mumford & Huang (2001) Int. J. Comput. Vis. 41, 35, doi:10.1023/A:1011109015675 (dead leaves).
     ISO 12233:2017 (slanted-edge resolution target).
 """
+
 from __future__ import annotations
 
 import math
@@ -20,12 +21,21 @@ import math
 import torch
 
 from .. import _checks
-from ..datasets.cie import d65
 from ..colorimetry import luminance_cd_m2
+from ..datasets.cie import d65
 from ..spectral import energy_to_quanta
 
-__all__ = ["coordinates_deg", "uniform", "harmonic", "gabor", "slanted_edge", "checkerboard", "dead_leaves",
-           "to_rgb", "to_radiance"]
+__all__ = [
+    "coordinates_deg",
+    "uniform",
+    "harmonic",
+    "gabor",
+    "slanted_edge",
+    "checkerboard",
+    "dead_leaves",
+    "to_rgb",
+    "to_radiance",
+]
 
 
 def _size(size) -> tuple:
@@ -51,8 +61,10 @@ def _batch(params: dict, batch_size, dtype) -> tuple:
     if batch_size is not None:
         sizes.add(int(batch_size))
     if len(sizes) > 1:
-        raise ValueError(f"per-image parameters must all have the same length B, got lengths "
-                         f"{ {k: t.numel() for k, t in tensors.items()} } and batch_size={batch_size}")
+        raise ValueError(
+            f"per-image parameters must all have the same length B, got lengths "
+            f"{ {k: t.numel() for k, t in tensors.items()} } and batch_size={batch_size}"
+        )
     b = sizes.pop() if sizes else 1
     out = {}
     for k, t in tensors.items():
@@ -79,9 +91,19 @@ def uniform(size, *, level=0.5, batch_size: int | None = None, dtype=torch.float
     return p["level"].expand(b, 1, h, w).clone()
 
 
-def harmonic(size, *, pixel_size_deg: float, cycles_per_deg=4.0, orientation_deg=0.0, phase_deg=0.0,
-             contrast=1.0, mean=0.5, gaussian_sigma_deg=None, batch_size: int | None = None,
-             dtype=torch.float64) -> torch.Tensor:
+def harmonic(
+    size,
+    *,
+    pixel_size_deg: float,
+    cycles_per_deg=4.0,
+    orientation_deg=0.0,
+    phase_deg=0.0,
+    contrast=1.0,
+    mean=0.5,
+    gaussian_sigma_deg=None,
+    batch_size: int | None = None,
+    dtype=torch.float64,
+) -> torch.Tensor:
     r"""A sinusoidal grating (optionally Gaussian-windowed: a Gabor), ``(B, 1, H, W)``.
 
     .. math:: I(x, y) = m\,\big(1 + c\,g(x, y)\cos(2\pi f (x\cos\theta + y\sin\theta) + \phi)\big),
@@ -99,23 +121,31 @@ def harmonic(size, *, pixel_size_deg: float, cycles_per_deg=4.0, orientation_deg
         batch_size: B when every parameter is a scalar.
     """
     x, y = coordinates_deg(size, pixel_size_deg, dtype)
-    params = {"cycles_per_deg": cycles_per_deg, "orientation_deg": orientation_deg, "phase_deg": phase_deg,
-              "contrast": contrast, "mean": mean}
+    params = {
+        "cycles_per_deg": cycles_per_deg,
+        "orientation_deg": orientation_deg,
+        "phase_deg": phase_deg,
+        "contrast": contrast,
+        "mean": mean,
+    }
     if gaussian_sigma_deg is not None:
         params["gaussian_sigma_deg"] = gaussian_sigma_deg
     b, p = _batch(params, batch_size, dtype)
     _checks.check_range(p["contrast"], "contrast", 0.0, 1.0)
     if bool((p["mean"] * (1 + p["contrast"]) > 1 + 1e-12).any()) or bool((p["mean"] < 0).any()):
-        raise ValueError("mean * (1 + contrast) must lie in [0, 1] so the pattern stays in [0, 1], got "
-                         f"mean={p['mean'].flatten().tolist()}, contrast={p['contrast'].flatten().tolist()}")
+        raise ValueError(
+            "mean * (1 + contrast) must lie in [0, 1] so the pattern stays in [0, 1], got "
+            f"mean={p['mean'].flatten().tolist()}, contrast={p['contrast'].flatten().tolist()}"
+        )
     th = torch.deg2rad(p["orientation_deg"])
-    carrier = torch.cos(2 * math.pi * p["cycles_per_deg"] * (x * torch.cos(th) + y * torch.sin(th))
-                        + torch.deg2rad(p["phase_deg"]))
+    carrier = torch.cos(
+        2 * math.pi * p["cycles_per_deg"] * (x * torch.cos(th) + y * torch.sin(th)) + torch.deg2rad(p["phase_deg"])
+    )
     if gaussian_sigma_deg is not None:
         s = p["gaussian_sigma_deg"]
         if bool((s <= 0).any()):
             raise ValueError(f"gaussian_sigma_deg must be > 0, got {s.flatten().tolist()}")
-        carrier = carrier * torch.exp(-(x ** 2 + y ** 2) / (2 * s ** 2))
+        carrier = carrier * torch.exp(-(x**2 + y**2) / (2 * s**2))
     return (p["mean"] * (1 + p["contrast"] * carrier)).clamp(0.0, 1.0)
 
 
@@ -124,8 +154,9 @@ def gabor(size, *, pixel_size_deg: float, gaussian_sigma_deg=0.25, **kwargs) -> 
     return harmonic(size, pixel_size_deg=pixel_size_deg, gaussian_sigma_deg=gaussian_sigma_deg, **kwargs)
 
 
-def slanted_edge(size, *, angle_deg=5.0, low=0.2, high=0.8, batch_size: int | None = None,
-                 dtype=torch.float64) -> torch.Tensor:
+def slanted_edge(
+    size, *, angle_deg=5.0, low=0.2, high=0.8, batch_size: int | None = None, dtype=torch.float64
+) -> torch.Tensor:
     """A step edge through the centre, tilted ``angle_deg`` from vertical; ``low`` left, ``high`` right.
 
     Pixels the edge crosses get their covered fraction (area sampling), so the edge is not aliased.
@@ -138,13 +169,14 @@ def slanted_edge(size, *, angle_deg=5.0, low=0.2, high=0.8, batch_size: int | No
     th = torch.deg2rad(p["angle_deg"])
     # signed distance (pixels) from the edge line through the centre, normal (cos th, -sin th)
     d = x * torch.cos(th) - y * torch.sin(th)
-    half = 0.5 * (torch.cos(th).abs() + torch.sin(th).abs())      # half-width of a pixel along the normal
+    half = 0.5 * (torch.cos(th).abs() + torch.sin(th).abs())  # half-width of a pixel along the normal
     frac = ((d + half) / (2 * half)).clamp(0.0, 1.0)
     return p["low"] + (p["high"] - p["low"]) * frac
 
 
-def checkerboard(size, *, check_size_px: int = 8, low=0.0, high=1.0, batch_size: int | None = None,
-                 dtype=torch.float64) -> torch.Tensor:
+def checkerboard(
+    size, *, check_size_px: int = 8, low=0.0, high=1.0, batch_size: int | None = None, dtype=torch.float64
+) -> torch.Tensor:
     """A checkerboard of ``check_size_px`` squares, top-left check ``high``."""
     h, w = _size(size)
     n = int(check_size_px)
@@ -159,8 +191,17 @@ def checkerboard(size, *, check_size_px: int = 8, low=0.0, high=1.0, batch_size:
     return p["low"] + (p["high"] - p["low"]) * even
 
 
-def dead_leaves(size, *, batch_size: int = 1, n_disks: int = 300, radius_px=(2.0, 64.0), exponent: float = 3.0,
-                color: bool = True, generator: torch.Generator | None = None, dtype=torch.float64) -> torch.Tensor:
+def dead_leaves(
+    size,
+    *,
+    batch_size: int = 1,
+    n_disks: int = 300,
+    radius_px=(2.0, 64.0),
+    exponent: float = 3.0,
+    color: bool = True,
+    generator: torch.Generator | None = None,
+    dtype=torch.float64,
+) -> torch.Tensor:
     """Dead-leaves images: occluding disks with power-law radii ``p(r) ∝ r^-exponent``.
 
     Disks are dropped front to back order-free (later disks cover earlier ones); the background is
@@ -178,7 +219,7 @@ def dead_leaves(size, *, batch_size: int = 1, n_disks: int = 300, radius_px=(2.0
     u = torch.rand(batch_size, n_disks, generator=g, dtype=dtype)
     # inverse CDF of p(r) ∝ r^-a on [r0, r1]
     a1 = 1.0 - exponent
-    radius = (r0 ** a1 + u * (r1 ** a1 - r0 ** a1)) ** (1.0 / a1)
+    radius = (r0**a1 + u * (r1**a1 - r0**a1)) ** (1.0 / a1)
     cy = torch.rand(batch_size, n_disks, generator=g, dtype=dtype) * h
     cx = torch.rand(batch_size, n_disks, generator=g, dtype=dtype) * w
     value = torch.rand(batch_size, n_disks, c, generator=g, dtype=dtype)
@@ -186,8 +227,9 @@ def dead_leaves(size, *, batch_size: int = 1, n_disks: int = 300, radius_px=(2.0
     xx = torch.arange(w, dtype=dtype)[None, :] + 0.5
     img = value[:, 0, :, None, None].expand(batch_size, c, h, w).clone()
     for k in range(1, n_disks):
-        inside = ((yy - cy[:, k, None, None]) ** 2 + (xx - cx[:, k, None, None]) ** 2
-                  <= radius[:, k, None, None] ** 2)                                  # (B, H, W)
+        inside = (yy - cy[:, k, None, None]) ** 2 + (xx - cx[:, k, None, None]) ** 2 <= radius[
+            :, k, None, None
+        ] ** 2  # (B, H, W)
         img = torch.where(inside[:, None], value[:, k, :, None, None], img)
     return img
 
@@ -205,8 +247,9 @@ def to_rgb(pattern: torch.Tensor, color=(1.0, 1.0, 1.0)) -> torch.Tensor:
     return pattern * col.expand(3).reshape(1, 3, 1, 1)
 
 
-def to_radiance(pattern: torch.Tensor, wavelengths_nm, *, spectrum_w=None,
-                mean_luminance_cd_m2: float = 100.0) -> torch.Tensor:
+def to_radiance(
+    pattern: torch.Tensor, wavelengths_nm, *, spectrum_w=None, mean_luminance_cd_m2: float = 100.0
+) -> torch.Tensor:
     r"""Intensity pattern ``(B, 1, H, W)`` -> hyperspectral radiance ``(B, L, H, W)``, photons/(s·sr·m²·nm).
 
     Each pixel's spectrum is ``pattern(x) · s(λ)``, with ``s`` the relative spectral power
@@ -232,6 +275,6 @@ def to_radiance(pattern: torch.Tensor, wavelengths_nm, *, spectrum_w=None,
     mean_pattern = pattern.mean(dim=(1, 2, 3))
     if bool((mean_pattern <= 0).any()):
         raise ValueError("pattern images with zero mean cannot be scaled to mean_luminance_cd_m2")
-    scale = target / (y_unit * mean_pattern)                     # (B,)
+    scale = target / (y_unit * mean_pattern)  # (B,)
     qs = q.to(dtype=pattern.dtype, device=pattern.device)
     return pattern * qs.reshape(1, -1, 1, 1) * scale.reshape(-1, 1, 1, 1)

@@ -1,5 +1,3 @@
-import math
-
 import numpy as np
 import pytest
 import torch
@@ -41,8 +39,9 @@ class TestCurcio:
     def test_table_values(self, shared_isetbio):
         # at the table's own eccentricities (mapped to degrees with the Watson formula) the density is
         # the tabulated value (ISETBio coneDensityReadData), on every meridian
-        rows = np.genfromtxt(shared_isetbio / "cone_density_Curcio1990.csv", delimiter=",", dtype=None,
-                             names=True, encoding=None)
+        rows = np.genfromtxt(
+            shared_isetbio / "cone_density_Curcio1990.csv", delimiter=",", dtype=None, names=True, encoding=None
+        )
         angle = {"temporal": 0.0, "superior": 90.0, "nasal": 180.0, "inferior": 270.0}
         for name, mm, dens in rows[rows["ecc_mm"] < 17][::5]:
             deg = _watson_inverse(float(mm))

@@ -34,7 +34,7 @@ def test_microsaccade_rate():
     # Γ(5, mean 0.45 s) intervals: about 2.2 microsaccades per second; count fast onsets (> 10 deg/s)
     em = rt.FixationalEyeMovements()
     p = em.sample(20, duration_s=2.0, generator=torch.Generator().manual_seed(1))
-    fast = (p[:, 5:] - p[:, :-5]).norm(dim=-1) / 0.005 > 10          # deg/s over 5 ms windows
+    fast = (p[:, 5:] - p[:, :-5]).norm(dim=-1) / 0.005 > 10  # deg/s over 5 ms windows
     onsets = (fast[:, 1:] & ~fast[:, :-1]).sum()
     rate = float(onsets) / (20 * 2.0)
     assert 1.4 < rate < 3.0
@@ -50,7 +50,7 @@ def test_bad():
 
 # ----- defaults dataclass, public names, devices (issue #13) -----
 
-QUICK = FixationalEyeMovementsDefaults(stabilization_s=0.05)      # a short settling time keeps these fast
+QUICK = FixationalEyeMovementsDefaults(stabilization_s=0.05)  # a short settling time keeps these fast
 
 
 def test_defaults_dataclass_is_the_only_place_of_the_defaults():
@@ -65,8 +65,7 @@ def test_defaults_dataclass_is_the_only_place_of_the_defaults():
     # the old public names (the dataclass fields of 0.1) still read, with the published values
     em = rt.FixationalEyeMovements()
     assert em.params == FixationalEyeMovementsDefaults()
-    assert (em.control_gamma, em.feedback_delay_s, em.arcmin_per_unit, em.step_s) == (0.25, (0.070, 0.040), 0.5,
-                                                                                      0.001)
+    assert (em.control_gamma, em.feedback_delay_s, em.arcmin_per_unit, em.step_s) == (0.25, (0.070, 0.040), 0.5, 0.001)
 
 
 def test_modified_defaults_change_the_paths_and_keywords_win():
@@ -77,8 +76,12 @@ def test_modified_defaults_change_the_paths_and_keywords_win():
     b = double.sample(2, duration_s=0.05, generator=g())
     # the same model path scaled by 1.0 vs 0.5 arcmin per unit: a power-of-two factor, exact in binary
     torch.testing.assert_close(b, 2 * a, rtol=0, atol=0)
-    over = rt.FixationalEyeMovements(dataclasses.replace(QUICK, microsaccades=False), microsaccades=True,
-                                     arcmin_per_unit=1.0, microsaccade_mean_interval_s=0.01)
+    over = rt.FixationalEyeMovements(
+        dataclasses.replace(QUICK, microsaccades=False),
+        microsaccades=True,
+        arcmin_per_unit=1.0,
+        microsaccade_mean_interval_s=0.01,
+    )
     assert over.microsaccades is True and over.arcmin_per_unit == 1.0 and over.stabilization_s == 0.05
     # microsaccades every ~10 ms: saccadic speeds (> 10 deg/s over 5 ms) appear in 50 ms
     c = over.sample(2, duration_s=0.05, generator=g())
@@ -105,8 +108,11 @@ def test_sample_device_argument():
     b = em.sample(2, duration_s=0.02, generator=torch.Generator().manual_seed(1), device="cpu")
     assert a.device.type == "cpu" and a.dtype == torch.float64 and torch.equal(a, b)
     # a generator on another device than the one asked for is refused before anything is drawn
-    with pytest.raises(ValueError, match=r"generator is on cpu but device is cuda: pass "
-                                         r"torch.Generator\(device='cuda'\) or device='cpu'"):
+    with pytest.raises(
+        ValueError,
+        match=r"generator is on cpu but device is cuda: pass "
+        r"torch.Generator\(device='cuda'\) or device='cpu'",
+    ):
         em.sample(1, duration_s=0.01, generator=torch.Generator(), device="cuda")
     with pytest.raises(TypeError, match="generator must be a torch.Generator"):
         em.sample(1, duration_s=0.01, generator=0)

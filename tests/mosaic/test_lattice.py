@@ -24,15 +24,17 @@ def _density_integral(x0, x1, y0, y1, n=200):
     ys = np.linspace(y0, y1, n + 1)
     xc, yc = 0.5 * (xs[1:] + xs[:-1]), 0.5 * (ys[1:] + ys[:-1])
     gx, gy = np.meshgrid(xc, yc)
-    return cone_density_per_deg2(gx, gy).sum() * (x1 - x0) * (y1 - y0) / n ** 2
+    return cone_density_per_deg2(gx, gy).sum() * (x1 - x0) * (y1 - y0) / n**2
 
 
 class TestGeometry:
     def test_counts_follow_curcio(self, fovea, strip):
         # cones in sub-squares vs the integral of the Curcio density: 5% (lattice discreteness at the
         # square edges is ~1 cone row, i.e. 1-3% for these squares)
-        for m, boxes in ((fovea, [(-0.5, 0.0, -0.5, 0.0), (0.0, 0.5, 0.0, 0.5), (-0.25, 0.25, -0.25, 0.25)]),
-                         (strip, [(2.0, 3.0, -0.5, 0.5), (5.0, 6.0, -0.5, 0.5)])):
+        for m, boxes in (
+            (fovea, [(-0.5, 0.0, -0.5, 0.0), (0.0, 0.5, 0.0, 0.5), (-0.25, 0.25, -0.25, 0.25)]),
+            (strip, [(2.0, 3.0, -0.5, 0.5), (5.0, 6.0, -0.5, 0.5)]),
+        ):
             p = m.positions_deg.numpy()
             for x0, x1, y0, y1 in boxes:
                 count = ((p[:, 0] >= x0) & (p[:, 0] < x1) & (p[:, 1] >= y0) & (p[:, 1] < y1)).sum()
@@ -48,13 +50,13 @@ class TestGeometry:
             s = hex_spacing(cone_density_per_deg2(p[:, 0], p[:, 1]))
             assert 0.95 < np.median(d[:, 1:].mean(1) / s) < 1.05
             assert 0.8 < np.median(d[:, 1] / s) <= 1.0
-            assert np.percentile(d[:, 1] / s, 1) > 0.5           # no overlapping cones
+            assert np.percentile(d[:, 1] / s, 1) > 0.5  # no overlapping cones
 
     def test_spacing_field(self, fovea):
         s_um = fovea.spacing_um.numpy()
         p = fovea.positions_deg.numpy()
         ecc = np.hypot(p[:, 0], p[:, 1])
-        mag = 0.268 + 2 * 0.0003427 * ecc - 3 * 8.3309e-6 * ecc ** 2
+        mag = 0.268 + 2 * 0.0003427 * ecc - 3 * 8.3309e-6 * ecc**2
         np.testing.assert_allclose(s_um, hex_spacing(cone_density_per_deg2(p[:, 0], p[:, 1])) * mag * 1e3, rtol=1e-12)
         np.testing.assert_allclose(fovea.aperture_diameter_um.numpy(), 0.79 * s_um, rtol=1e-12)
         # foveal cone spacing ~2.3 µm for 250,000 cones/mm² (√(2/(√3·0.25)) µm = 2.15 µm)
@@ -139,6 +141,7 @@ class TestViews:
         matplotlib = pytest.importorskip("matplotlib")
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+
         fig, ax = plt.subplots()
         fovea.plot(ax)
         fig.savefig(tmp_path / "m.png")

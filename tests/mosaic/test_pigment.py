@@ -23,7 +23,7 @@ def test_peak_quantal_efficiency():
     wl = rt.wavelengths_nm(400, 700, 1)
     qe = quantal_efficiency(wl, torch.tensor([0]), torch.tensor([30.0]), vary_outer_segment=False)
     peak = float(qe.max())
-    assert abs(peak - 2 / 3 * (1 - 10 ** -0.5)) < 0.01      # macular ~0.0014 at 30 deg, absorbance peak ~1
+    assert abs(peak - 2 / 3 * (1 - 10**-0.5)) < 0.01  # macular ~0.0014 at 30 deg, absorbance peak ~1
 
 
 def test_outer_segment_table():

@@ -1,6 +1,3 @@
-import math
-
-import numpy as np
 import pytest
 import torch
 
@@ -36,7 +33,7 @@ class TestExcitations:
         h, w = 40, 50
         xs = 1.02 + (torch.arange(w, dtype=torch.float64) - (w - 1) / 2) * PIX
         ys = 0.48 + ((h - 1) / 2 - torch.arange(h, dtype=torch.float64)) * PIX
-        ramp = 1.0 + 0.3 * xs[None, :] - 0.7 * ys[:, None]                # > 0 over the image
+        ramp = 1.0 + 0.3 * xs[None, :] - 0.7 * ys[:, None]  # > 0 over the image
         img = (ramp[None, None] * 1e16).expand(1, WL.numel(), h, w)
         p = mosaic.positions_deg
         at_cone = 1.0 + 0.3 * p[:, 0] - 0.7 * p[:, 1]
@@ -54,7 +51,7 @@ class TestExcitations:
         # the default tolerance 1e-6 bounds the reconstructed relative residual of every type
         assert max(s.qe_lowrank_relative_error) <= 1e-6
         exactish = sampler(mosaic, qe_rank_tolerance=1e-12)
-        assert max(exactish.qe_lowrank_relative_error) < 1e-8       # float64 SVD floor ~1e-9
+        assert max(exactish.qe_lowrank_relative_error) < 1e-8  # float64 SVD floor ~1e-9
         flat = sampler(mosaic, eccentricity_varying=False)
         assert flat.qe_rank == 1
 
@@ -93,7 +90,7 @@ class TestExcitations:
         img = torch.rand(3, WL.numel(), 40, 50, dtype=torch.float64) * 1e16
         out = s(img)
         for i in range(3):
-            torch.testing.assert_close(out[i:i + 1], s(img[i:i + 1]), rtol=1e-13, atol=0)
+            torch.testing.assert_close(out[i : i + 1], s(img[i : i + 1]), rtol=1e-13, atol=0)
 
     def test_float32(self, mosaic):
         s = sampler(mosaic)
@@ -142,8 +139,9 @@ class TestNoise:
 class TestGradcheck:
     def test_gradcheck(self):
         m = rt.ConeMosaic.generate(size_deg=0.08, center_deg=(3.0, 0.0), seed=0)
-        s = rt.ConeMosaicSampling(m, wavelengths_nm=torch.tensor([500.0, 600.0]), pixel_size_deg=0.02,
-                                  image_size=(7, 7))
+        s = rt.ConeMosaicSampling(
+            m, wavelengths_nm=torch.tensor([500.0, 600.0]), pixel_size_deg=0.02, image_size=(7, 7)
+        )
         x = torch.rand(1, 2, 7, 7, dtype=torch.float64, requires_grad=True)
         assert torch.autograd.gradcheck(lambda e: s(e) * 1e-3, (x,))
 
@@ -179,8 +177,9 @@ class TestDerivedState:
     def _shifted(mosaic, dx_deg):
         import dataclasses
 
-        return dataclasses.replace(mosaic, positions_deg=mosaic.positions_deg + torch.tensor([dx_deg, 0.0],
-                                                                                              dtype=torch.float64))
+        return dataclasses.replace(
+            mosaic, positions_deg=mosaic.positions_deg + torch.tensor([dx_deg, 0.0], dtype=torch.float64)
+        )
 
     def test_load_state_dict_from_a_differently_placed_twin(self, mosaic):
         a = sampler(mosaic)
@@ -200,9 +199,13 @@ class TestDerivedState:
             a.positions_deg[:, 0] += 0.03
         torch.testing.assert_close(a(x), b(x), rtol=1e-12, atol=0)
         with torch.no_grad():
-            a.aperture_diameter_um.mul_(1.2)                        # larger apertures: areas and points follow
-        ref = rt.ConeMosaicSampling(self._scaled(self._shifted(mosaic, 0.03), 1.2), wavelengths_nm=WL,
-                                    pixel_size_deg=PIX, image_center_deg=mosaic.center_deg)
+            a.aperture_diameter_um.mul_(1.2)  # larger apertures: areas and points follow
+        ref = rt.ConeMosaicSampling(
+            self._scaled(self._shifted(mosaic, 0.03), 1.2),
+            wavelengths_nm=WL,
+            pixel_size_deg=PIX,
+            image_center_deg=mosaic.center_deg,
+        )
         torch.testing.assert_close(a(x), ref(x), rtol=1e-12, atol=0)
 
     @staticmethod
@@ -215,8 +218,14 @@ class TestDerivedState:
         # retinatorch 0.1 saved the derived tables too; such files still load
         a = sampler(mosaic)
         sd = a.state_dict()
-        sd.update({"delta_nm": a.delta_nm, "aperture_area_m2": a.aperture_area_m2, "qe_coefficients":
-                   a.qe_coefficients, "qe_basis": a.qe_basis})
+        sd.update(
+            {
+                "delta_nm": a.delta_nm,
+                "aperture_area_m2": a.aperture_area_m2,
+                "qe_coefficients": a.qe_coefficients,
+                "qe_basis": a.qe_basis,
+            }
+        )
         a.load_state_dict(sd)
 
     def test_deepcopy_and_pickle(self, mosaic):
@@ -242,4 +251,6 @@ class TestDerivedState:
         params = rt.mosaic.ConeMosaicSamplingDefaults(integration_time_s=0.01, noise="poisson")
         s = rt.ConeMosaicSampling(mosaic, params, wavelengths_nm=WL, pixel_size_deg=PIX)
         assert s.integration_time_s == 0.01 and s.noise == "poisson"
-        assert rt.ConeMosaicSampling(mosaic, params, wavelengths_nm=WL, pixel_size_deg=PIX, noise="none").noise == "none"
+        assert (
+            rt.ConeMosaicSampling(mosaic, params, wavelengths_nm=WL, pixel_size_deg=PIX, noise="none").noise == "none"
+        )

@@ -42,7 +42,7 @@ def test_shapes_gradient_and_constant(mosaic):
     v = torch.full((3, mosaic.n_cones), 7.0, dtype=torch.float64, requires_grad=True)
     out = to_img(v)
     assert out.shape == (3, 3, 20, 30)
-    torch.testing.assert_close(out, torch.full_like(out, 7.0))     # weights sum to 1
+    torch.testing.assert_close(out, torch.full_like(out, 7.0))  # weights sum to 1
     out.sum().backward()
     assert torch.isfinite(v.grad).all()
     assert abs(float(v.grad.sum()) - 3 * 3 * 20 * 30) < 1e-9

@@ -8,7 +8,7 @@ import retinatorch as rt
 from retinatorch.datasets import zernike as zdata
 from retinatorch.optics.wavefront_optics import convolve_psf
 
-WL = rt.wavelengths_nm(400, 700, 30)           # 11 bands keep construction fast
+WL = rt.wavelengths_nm(400, 700, 30)  # 11 bands keep construction fast
 PIX = 1.0 / 60
 
 
@@ -27,14 +27,19 @@ class TestForward:
 
     def test_point_source_energy(self):
         # an impulse far from the borders keeps its total energy (zero padding, PSF inside the image)
-        o = rt.WavefrontOptics.diffraction_limited(wavelengths_nm=WL, pixel_size_deg=PIX, padding="zero",
-                                                   lens_density=0.0)
+        o = rt.WavefrontOptics.diffraction_limited(
+            wavelengths_nm=WL, pixel_size_deg=PIX, padding="zero", lens_density=0.0
+        )
         k = o.psf_size_px
         rad = torch.zeros(1, WL.numel(), k + 20, k + 20, dtype=torch.float64)
         rad[..., (k + 20) // 2, (k + 20) // 2] = 1.0
         out = o(rad)
-        torch.testing.assert_close(out.sum(dim=(-2, -1)), torch.full((1, WL.numel()), o.irradiance_factor(),
-                                                                     dtype=torch.float64), rtol=1e-10, atol=0)
+        torch.testing.assert_close(
+            out.sum(dim=(-2, -1)),
+            torch.full((1, WL.numel()), o.irradiance_factor(), dtype=torch.float64),
+            rtol=1e-10,
+            atol=0,
+        )
 
     @pytest.mark.parametrize("size,k", [((20, 27), 9), ((12, 10), 31)])
     def test_convolution_equals_direct_linear_convolution(self, size, k):
@@ -54,13 +59,13 @@ class TestForward:
             for band in range(3):
                 mu = float(img[b, band].mean())
                 padded = torch.nn.functional.pad(img[b, band] - mu, (half, half, half, half)).numpy()
-                ref = convolve2d(padded, psf[band].numpy(), mode="same")[half:half + h, half:half + w] + mu
+                ref = convolve2d(padded, psf[band].numpy(), mode="same")[half : half + h, half : half + w] + mu
                 np.testing.assert_allclose(out[b, band].numpy(), ref, rtol=0, atol=1e-12)
 
     def test_psf_in_wavelength_blocks_equals_one_block(self, human):
         # memory bound: computing the fine PSFs a few wavelengths at a time must not change them
         whole = human.psf()
-        human._FINE_BLOCK_ELEMENTS = 3 * human.num_fine_samples ** 2      # 3 wavelengths per block
+        human._FINE_BLOCK_ELEMENTS = 3 * human.num_fine_samples**2  # 3 wavelengths per block
         try:
             torch.testing.assert_close(human._compute_psf(torch.float64), whole, rtol=0, atol=1e-15)
         finally:
@@ -76,26 +81,34 @@ class TestForward:
     def test_irradiance_factor_camera_equation(self, human):
         # for N = f/p >> 1 the factor tends to the camera equation π/(4N²): 0.2% apart at N = 5.7
         n = human.focal_length_mm / human.pupil_diameter_mm
-        assert abs(human.irradiance_factor() / (math.pi / (4 * n ** 2)) - 1) < 0.01
+        assert abs(human.irradiance_factor() / (math.pi / (4 * n**2)) - 1) < 0.01
 
     def test_diffraction_limited_otf_times_pixel(self):
         # area sampling = diffraction OTF × the pixel's sinc (pixel-box blur), sampled at the pixel
         # pitch: its DFT is that product aliased by the sampling rate fs (sum over k, l shifts of fs)
-        o = rt.WavefrontOptics.diffraction_limited(wavelengths_nm=torch.tensor([550.0]), pixel_size_deg=0.5 / 60,
-                                                   pupil_diameter_mm=3.0, lens_density=0.0, psf_radius_factor=80)
+        o = rt.WavefrontOptics.diffraction_limited(
+            wavelengths_nm=torch.tensor([550.0]),
+            pixel_size_deg=0.5 / 60,
+            pupil_diameter_mm=3.0,
+            lens_density=0.0,
+            psf_radius_factor=80,
+        )
         otf = o.otf()[0].real
         k = o.psf_size_px
         a = o.pixel_size_deg
-        fx = ((torch.arange(k) - k // 2) / (k * a)).numpy()                 # cycles/deg
+        fx = ((torch.arange(k) - k // 2) / (k * a)).numpy()  # cycles/deg
         fs = 1 / a
 
         def dl_otf(fxx, fyy):
             nu = np.hypot(fxx, fyy) * 180 / np.pi * 550e-6 / 3.0
             nu = np.minimum(nu, 1.0)
-            return (2 / np.pi) * (np.arccos(nu) - nu * np.sqrt(1 - nu ** 2))
+            return (2 / np.pi) * (np.arccos(nu) - nu * np.sqrt(1 - nu**2))
 
-        expected = sum(dl_otf(fx + i * fs, j * fs) * np.sinc((fx + i * fs) * a) * np.sinc(j * fs * a)
-                       for i in range(-2, 3) for j in range(-2, 3))
+        expected = sum(
+            dl_otf(fx + i * fs, j * fs) * np.sinc((fx + i * fs) * a) * np.sinc(j * fs * a)
+            for i in range(-2, 3)
+            for j in range(-2, 3)
+        )
         # the square-grid pupil's ~1% MTF error (see test_wavefront.py) enters once per aliased copy:
         # 1.5% absolute, 2% near Nyquist where two copies meet; a missing sinc or wrong pixel pitch
         # would be off by 10-30% at these frequencies
@@ -121,7 +134,7 @@ class TestForward:
     def test_otf_cache_survives_to_float32(self):
         # Module.to(float32) must not drop the OTF's imaginary part (an asymmetric PSF needs it)
         z = torch.zeros(15, dtype=torch.float64)
-        z[7] = 0.15                                                     # coma: asymmetric PSF
+        z[7] = 0.15  # coma: asymmetric PSF
         kw = dict(wavelengths_nm=WL, pixel_size_deg=PIX, zernike_um=z)
         cached = rt.WavefrontOptics(image_size=(32, 32), **kw).to(torch.float32)
         x = torch.rand(1, WL.numel(), 32, 32, dtype=torch.float64)
@@ -132,7 +145,7 @@ class TestForward:
         x = torch.rand(3, WL.numel(), 24, 20, dtype=torch.float64)
         out = human(x)
         for i in range(3):
-            torch.testing.assert_close(out[i:i + 1], human(x[i:i + 1]), rtol=1e-12, atol=0)
+            torch.testing.assert_close(out[i : i + 1], human(x[i : i + 1]), rtol=1e-12, atol=0)
 
     def test_batched_eyes(self):
         z = rt.sample_thibos_zernike(2, 3.0, generator=torch.Generator().manual_seed(1))
@@ -141,7 +154,7 @@ class TestForward:
         out = both(x)
         for i in range(2):
             one = rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=PIX, zernike_um=z[i], psf_size_px=41)
-            torch.testing.assert_close(out[i:i + 1], one(x[i:i + 1]), rtol=1e-10, atol=0)
+            torch.testing.assert_close(out[i : i + 1], one(x[i : i + 1]), rtol=1e-10, atol=0)
         with pytest.raises(ValueError, match="must match the 2 eyes"):
             both(x[:1])
 
@@ -170,8 +183,13 @@ class TestLearnable:
 
     def test_fit_defocus_by_gradient_descent(self):
         # recover 0.4 D of defocus from the image of an edge: the loss falls and the estimate moves to it
-        kw = dict(wavelengths_nm=torch.tensor([550.0]), pixel_size_deg=0.5 / 60, zernike_um=torch.zeros(15),
-                  lca=False, psf_size_px=41)
+        kw = dict(
+            wavelengths_nm=torch.tensor([550.0]),
+            pixel_size_deg=0.5 / 60,
+            zernike_um=torch.zeros(15),
+            lca=False,
+            psf_size_px=41,
+        )
         target = rt.WavefrontOptics(defocus_diopters=0.4, **kw)
         x = rt.scene.slanted_edge(48, angle_deg=3.0, low=0.1, high=0.9)
         y = target(x)
@@ -198,12 +216,15 @@ class TestLearnable:
 
 
 class TestExtremes:
-    @pytest.mark.parametrize("kw", [
-        dict(pupil_diameter_mm=1.0, zernike_um=torch.zeros(15), measured_pupil_diameter_mm=1.0),
-        dict(pupil_diameter_mm=8.0, zernike_um=torch.zeros(15), measured_pupil_diameter_mm=8.0),
-        dict(defocus_diopters=10.0),
-        dict(defocus_diopters=-10.0),
-    ])
+    @pytest.mark.parametrize(
+        "kw",
+        [
+            dict(pupil_diameter_mm=1.0, zernike_um=torch.zeros(15), measured_pupil_diameter_mm=1.0),
+            dict(pupil_diameter_mm=8.0, zernike_um=torch.zeros(15), measured_pupil_diameter_mm=8.0),
+            dict(defocus_diopters=10.0),
+            dict(defocus_diopters=-10.0),
+        ],
+    )
     def test_finite_float32_with_gradients(self, kw):
         wl = torch.tensor([380.0, 550.0, 780.0])
         o = rt.WavefrontOptics(wavelengths_nm=wl, pixel_size_deg=2 / 60, lens_density=0.0, **kw).to(torch.float32)
@@ -215,8 +236,14 @@ class TestExtremes:
 
     def test_8mm_10d_too_many_samples(self):
         with pytest.raises(ValueError, match="max_fine_samples"):
-            rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=PIX, zernike_um=torch.zeros(15),
-                               measured_pupil_diameter_mm=8, pupil_diameter_mm=8, defocus_diopters=10)
+            rt.WavefrontOptics(
+                wavelengths_nm=WL,
+                pixel_size_deg=PIX,
+                zernike_um=torch.zeros(15),
+                measured_pupil_diameter_mm=8,
+                pupil_diameter_mm=8,
+                defocus_diopters=10,
+            )
 
     def test_pixels_coarser_than_psf(self):
         with pytest.raises(ValueError, match="coarser than the whole PSF support"):
@@ -247,8 +274,9 @@ class TestBadInput:
 
 class TestSubjects:
     def test_standard_human_is_isetbio_wvf_human(self, shared_isetbio, human):
-        ref = np.loadtxt(shared_isetbio / "zernike" / "default_human_zcoeffs_wvfhuman_3mm.csv", delimiter=",",
-                         skiprows=1)[:, 1]
+        ref = np.loadtxt(
+            shared_isetbio / "zernike" / "default_human_zcoeffs_wvfhuman_3mm.csv", delimiter=",", skiprows=1
+        )[:, 1]
         np.testing.assert_array_equal(human.zernike_um.numpy(), ref)
 
     def test_from_thibos(self):
@@ -269,11 +297,12 @@ class TestSubjects:
         expect = 0.5 * (data[0, 1, 29] + data[0, 1, 30])
         expect[:3] = 0
         torch.testing.assert_close(mid, expect)
-        o = rt.WavefrontOptics.from_jaeken_artal(0, "right", 20.0, wavelengths_nm=WL, pixel_size_deg=PIX,
-                                                 pupil_diameter_mm=3.0)
+        o = rt.WavefrontOptics.from_jaeken_artal(
+            0, "right", 20.0, wavelengths_nm=WL, pixel_size_deg=PIX, pupil_diameter_mm=3.0
+        )
         assert o.measured_pupil_diameter_mm == 4.0 and torch.isfinite(o.psf()).all()
         with pytest.raises(ValueError, match="no measurement"):
-            rt.WavefrontOptics.jaeken_artal_zernike(2, "right", 8.0)   # a gap in subject 2's data
+            rt.WavefrontOptics.jaeken_artal_zernike(2, "right", 8.0)  # a gap in subject 2's data
 
     def test_polans(self):
         d = zdata.polans()
@@ -304,8 +333,15 @@ class TestSubjects:
         z = rt.sample_thibos_zernike(40, 3.0, generator=torch.Generator().manual_seed(0))
         z[:, [0, 1, 2, 4]] = 0
         n, sp = 256, 0.1
-        psf = rt.wavefront_psf(z, wavelengths_nm=[555.0], measured_pupil_diameter_mm=3, pupil_diameter_mm=3,
-                               num_samples=n, sample_spacing_arcmin=sp, lca=False)
+        psf = rt.wavefront_psf(
+            z,
+            wavelengths_nm=[555.0],
+            measured_pupil_diameter_mm=3,
+            pupil_diameter_mm=3,
+            num_samples=n,
+            sample_spacing_arcmin=sp,
+            lca=False,
+        )
         mtf = torch.fft.fft2(torch.fft.ifftshift(psf, dim=(-2, -1))).abs()[:, 0].mean(0)
         fy = torch.fft.fftfreq(n, d=sp / 60)
         fr = torch.hypot(*torch.meshgrid(fy, fy, indexing="ij"))
@@ -327,7 +363,7 @@ class TestDerivedState:
     def _twins(self):
         a = rt.WavefrontOptics(**self.KW)
         z = zdata.thibos_mean(3.0).clone()
-        z[7] = 0.1                                                     # coma: a different, asymmetric PSF
+        z[7] = 0.1  # coma: a different, asymmetric PSF
         b = rt.WavefrontOptics(zernike_um=z, defocus_diopters=0.5, lens_density=0.5, **self.KW)
         return a, b
 
@@ -337,7 +373,7 @@ class TestDerivedState:
         x = torch.rand(2, WL.numel(), 24, 24, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
         before = a(x)
         a.load_state_dict(b.state_dict())
-        assert a.psf_size_px == b.psf_size_px                          # the plan follows the larger blur
+        assert a.psf_size_px == b.psf_size_px  # the plan follows the larger blur
         torch.testing.assert_close(a(x), b(x), rtol=1e-12, atol=0)
         torch.testing.assert_close(a.psf(), b.psf(), rtol=0, atol=1e-15)
         assert float((a(x) - before).abs().max()) > 1e-3 * float(before.abs().max())
@@ -345,7 +381,7 @@ class TestDerivedState:
     def test_in_place_edits_take_effect(self):
         a, b = self._twins()
         x = torch.rand(1, WL.numel(), 24, 24, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
-        a(x)                                                           # fills the caches
+        a(x)  # fills the caches
         with torch.no_grad():
             a.zernike_um.copy_(b.zernike_um)
             a.defocus_diopters.fill_(0.5)
@@ -379,7 +415,7 @@ class TestDerivedState:
         c = copy.deepcopy(b)
         torch.testing.assert_close(c(x), ref, rtol=1e-12, atol=0)
         with torch.no_grad():
-            c.defocus_diopters.fill_(1.0)                              # the copy's caches are its own
+            c.defocus_diopters.fill_(1.0)  # the copy's caches are its own
         assert float((c(x) - ref).abs().max()) > 1e-3 * float(ref.abs().max())
         torch.testing.assert_close(b(x), ref, rtol=0, atol=0)
         d = pickle.loads(pickle.dumps(b))
@@ -391,11 +427,12 @@ class TestDerivedState:
     def test_learnable_psf_follows_an_optimizer_step(self):
         o = rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=PIX, learnable=("defocus_diopters",))
         with torch.no_grad():
-            before = o.psf()                                           # cached under no_grad
+            before = o.psf()  # cached under no_grad
             o.defocus_diopters.add_(0.5)
             after = o.psf()
-        ref = rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=PIX, defocus_diopters=0.5,
-                                 psf_size_px=o.psf_size_px).psf()
+        ref = rt.WavefrontOptics(
+            wavelengths_nm=WL, pixel_size_deg=PIX, defocus_diopters=0.5, psf_size_px=o.psf_size_px
+        ).psf()
         torch.testing.assert_close(after, ref, rtol=0, atol=1e-14)
         assert float((after - before).abs().max()) > 1e-4
 
@@ -416,14 +453,21 @@ class TestPublicComposition:
         x = torch.rand(2, WL.numel(), 20, 20, dtype=torch.float64, generator=torch.Generator().manual_seed(8))
         torch.testing.assert_close(human.apply_psf(x, human.psf()), human(x), rtol=1e-12, atol=0)
         z = human.zernike_um[None].expand(2, -1)
-        torch.testing.assert_close(human.apply_psf(x, human.psf_for(z), pupil_diameter_mm=torch.tensor([3.0, 3.0])),
-                                   human(x), rtol=1e-12, atol=0)
+        torch.testing.assert_close(
+            human.apply_psf(x, human.psf_for(z), pupil_diameter_mm=torch.tensor([3.0, 3.0])),
+            human(x),
+            rtol=1e-12,
+            atol=0,
+        )
 
     def test_kernel_spectrum_is_the_otf(self, human):
-        torch.testing.assert_close(human.kernel_spectrum(human.psf(), (20, 30)), human.otf((20, 30)),
-                                   rtol=0, atol=1e-15)
-        assert human.fft_shape((20, 30)) == (rt.optics.padded_fft_size(20, human.psf_size_px),
-                                             rt.optics.padded_fft_size(30, human.psf_size_px))
+        torch.testing.assert_close(
+            human.kernel_spectrum(human.psf(), (20, 30)), human.otf((20, 30)), rtol=0, atol=1e-15
+        )
+        assert human.fft_shape((20, 30)) == (
+            rt.optics.padded_fft_size(20, human.psf_size_px),
+            rt.optics.padded_fft_size(30, human.psf_size_px),
+        )
 
     def test_defaults_dataclass(self):
         # the layer takes its defaults dataclass; keyword arguments override it

@@ -14,7 +14,7 @@ def disk_quadrature(n_r=40, n_t=96):
     wr = 0.5 * w * rho
     th = np.arange(n_t) * 2 * np.pi / n_t
     R, T = np.meshgrid(rho, th, indexing="ij")
-    W = wr[:, None] * np.full(n_t, 2 * np.pi / n_t)[None, :] / np.pi   # normalised: area of unit disk = 1
+    W = wr[:, None] * np.full(n_t, 2 * np.pi / n_t)[None, :] / np.pi  # normalised: area of unit disk = 1
     return torch.as_tensor(R), torch.as_tensor(T), torch.as_tensor(W)
 
 
@@ -26,8 +26,15 @@ class TestIndices:
 
     def test_known(self):
         # ANSI Z80.28 table: j=0 piston, 1 (1,-1), 2 (1,1), 3 (2,-2), 4 (2,0), 5 (2,2), 12 (4,0)
-        assert [rt.osa_to_nm(j) for j in (0, 1, 2, 3, 4, 5, 12)] == [(0, 0), (1, -1), (1, 1), (2, -2), (2, 0),
-                                                                     (2, 2), (4, 0)]
+        assert [rt.osa_to_nm(j) for j in (0, 1, 2, 3, 4, 5, 12)] == [
+            (0, 0),
+            (1, -1),
+            (1, 1),
+            (2, -2),
+            (2, 0),
+            (2, 2),
+            (4, 0),
+        ]
 
     def test_bad(self):
         with pytest.raises(ValueError, match="non-negative integer"):
@@ -40,9 +47,9 @@ class TestPolynomials:
     def test_closed_forms(self):
         rho = torch.linspace(0, 1, 11, dtype=torch.float64)
         th = torch.full_like(rho, 0.7)
-        torch.testing.assert_close(rt.zernike_osa(4, rho, th), math.sqrt(3) * (2 * rho ** 2 - 1))
-        torch.testing.assert_close(rt.zernike_osa(3, rho, th), math.sqrt(6) * rho ** 2 * torch.sin(2 * th))
-        torch.testing.assert_close(rt.zernike_osa(12, rho, th), math.sqrt(5) * (6 * rho ** 4 - 6 * rho ** 2 + 1))
+        torch.testing.assert_close(rt.zernike_osa(4, rho, th), math.sqrt(3) * (2 * rho**2 - 1))
+        torch.testing.assert_close(rt.zernike_osa(3, rho, th), math.sqrt(6) * rho**2 * torch.sin(2 * th))
+        torch.testing.assert_close(rt.zernike_osa(12, rho, th), math.sqrt(5) * (6 * rho**4 - 6 * rho**2 + 1))
         torch.testing.assert_close(rt.zernike_osa(1, rho, th), 2 * rho * torch.sin(th))
 
     def test_orthonormal_on_disk(self):

@@ -4,6 +4,7 @@ The package's tests build the C++ kernel into one temporary cache folder (not th
 session compiles it once (plus the portable build and one real rebuild in the cache tests); the other cache
 tests copy the built files into their own ``tmp_path`` and stand in a copy for the compiler (``fast_build``).
 """
+
 import os
 import shutil
 import subprocess

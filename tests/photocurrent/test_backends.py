@@ -3,6 +3,7 @@ calls an explicit backend cannot serve, the deprecated compile= alias, and the d
 
 References: the eager torch path (whose currents the other tests hold to LSODA) for every result compared.
 """
+
 import copy
 import inspect
 import pickle
@@ -46,7 +47,7 @@ class TestResolution:
     def test_auto_cpu_inference_is_native(self, needs_compiler):
         ode = PhotocurrentODE("foveal")
         rate = _rate()
-        out = ode(rate, dt_s=1e-3)                  # no_grad not needed: nothing requires grad
+        out = ode(rate, dt_s=1e-3)  # no_grad not needed: nothing requires grad
         assert ode.backend_in_use == "native"
         torch.testing.assert_close(out, _eager(rate), rtol=0, atol=1e-9)
         with torch.no_grad():
@@ -60,12 +61,12 @@ class TestResolution:
         assert ode.backend_in_use == "eager" and out.requires_grad
         learned = PhotocurrentODE("foveal", learnable=("gain",))
         learned(_rate(), dt_s=1e-3)
-        assert learned.backend_in_use == "eager"             # a parameter requires grad
+        assert learned.backend_in_use == "eager"  # a parameter requires grad
         state = learned.steady_state(_rate()[:, 0])[0].detach().requires_grad_(True)
         given = PhotocurrentODE("foveal")
         given(_rate(), dt_s=1e-3, initial=state)
-        assert given.backend_in_use == "eager"              # the initial state requires grad
-        with torch.no_grad():                                # inference of a learnable layer: the kernel serves it
+        assert given.backend_in_use == "eager"  # the initial state requires grad
+        with torch.no_grad():  # inference of a learnable layer: the kernel serves it
             learned(_rate(), dt_s=1e-3)
         assert learned.backend_in_use == ("native" if rt.photocurrent.native._compiler() else "eager")
 
@@ -73,8 +74,11 @@ class TestResolution:
         # float16, substeps > 1, no compiler: eager, no warning (backend_in_use tells)
         with warnings.catch_warnings():
             warnings.simplefilter("error")
-            for ode, rate in ((PhotocurrentODE(), _rate(torch.float16)), (PhotocurrentODE(substeps=2), _rate()),
-                              (PhotocurrentODE(), _rate())):
+            for ode, rate in (
+                (PhotocurrentODE(), _rate(torch.float16)),
+                (PhotocurrentODE(substeps=2), _rate()),
+                (PhotocurrentODE(), _rate()),
+            ):
                 ode(rate, dt_s=1e-3)
                 assert ode.backend_in_use == "eager"
 
@@ -85,8 +89,10 @@ class TestResolution:
 
     def test_explicit_native_with_gradients_raises(self):
         ode = PhotocurrentODE(backend="native")
-        msg = ("backend='native' serves CPU inference in float32/float64 with one substep; this call needs "
-               "gradients: use backend='compile' or 'eager'")
+        msg = (
+            "backend='native' serves CPU inference in float32/float64 with one substep; this call needs "
+            "gradients: use backend='compile' or 'eager'"
+        )
         with pytest.raises(ValueError, match=msg.replace("(", r"\(").replace(")", r"\)")):
             ode(_rate(requires_grad=True), dt_s=1e-3)
         assert ode.backend_in_use is None
@@ -110,12 +116,12 @@ class TestResolution:
         torch.testing.assert_close(out, _eager(rate), rtol=0, atol=0)
         with warnings.catch_warnings():
             warnings.simplefilter("error")
-            ode(rate, dt_s=1e-3)                  # not tried again
+            ode(rate, dt_s=1e-3)  # not tried again
 
     def test_explicit_compile(self, needs_compiler):
         ode = PhotocurrentODE(backend="compile")
         rate = _rate()
-        out = ode(rate, dt_s=1e-3)                # inference too: explicit compile is never the kernel
+        out = ode(rate, dt_s=1e-3)  # inference too: explicit compile is never the kernel
         assert ode.backend_in_use == "compile" and ode._native is None
         torch.testing.assert_close(out, _eager(rate), rtol=1e-10, atol=1e-10)
 
@@ -127,7 +133,7 @@ class TestResolution:
             calls.append(1)
             raise RuntimeError("no toolchain")
 
-        ode._compiled_chunk = ode._compiled_step = broken      # what torch.compile gives where it cannot build
+        ode._compiled_chunk = ode._compiled_step = broken  # what torch.compile gives where it cannot build
         rate = _rate()
         with pytest.warns(RuntimeWarning, match="torch.compile failed .*no toolchain"):
             out = ode(rate, dt_s=1e-3)
@@ -148,8 +154,11 @@ class TestResolution:
             assert ode.backend_in_use == "eager"
 
     def test_unknown_backend(self):
-        with pytest.raises(ValueError, match=r"backend must be one of \['auto', 'eager', 'compile', 'native'\], "
-                                             r"got 'cuda'"):
+        with pytest.raises(
+            ValueError,
+            match=r"backend must be one of \['auto', 'eager', 'compile', 'native'\], "
+            r"got 'cuda'",
+        ):
             PhotocurrentODE(backend="cuda")
         with pytest.raises(TypeError, match="backend must be a str"):
             PhotocurrentODE(backend=True)
@@ -177,16 +186,18 @@ class TestCompileAlias:
         rate = _rate()
         with torch.no_grad():
             ode(rate, dt_s=1e-3)
-        assert ode.backend_in_use == "native"         # CPU inference: the kernel
+        assert ode.backend_in_use == "native"  # CPU inference: the kernel
         x = rate.clone().requires_grad_(True)
         out = ode(x, dt_s=1e-3)
-        assert ode.backend_in_use == "compile" and out.requires_grad      # gradients: torch.compile
+        assert ode.backend_in_use == "compile" and out.requires_grad  # gradients: torch.compile
         torch.testing.assert_close(out.detach(), _eager(rate), rtol=1e-10, atol=1e-10)
 
     @pytest.mark.parametrize("backend", ["eager", "native"])
     def test_conflicts(self, backend):
-        with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match=f"compile=True \\(deprecated\\) "
-                                                                                 f"conflicts with backend='{backend}'"):
+        with (
+            pytest.warns(DeprecationWarning),
+            pytest.raises(ValueError, match=f"compile=True \\(deprecated\\) conflicts with backend='{backend}'"),
+        ):
             PhotocurrentODE(compile=True, backend=backend)
 
     def test_with_backend_compile(self):
@@ -199,7 +210,7 @@ class TestDefaults:
         d = PhotocurrentODEDefaults(params="peripheral", backend="eager", substeps=2, max_pde_change=None)
         ode = PhotocurrentODE(d)
         assert (ode.params, ode.backend, ode.substeps, ode.max_pde_change) == (PERIPHERAL, "eager", 2, None)
-        assert PhotocurrentODE(d, substeps=3, max_pde_change=0.2).substeps == 3     # keywords override
+        assert PhotocurrentODE(d, substeps=3, max_pde_change=0.2).substeps == 3  # keywords override
         assert PhotocurrentODE(d, max_pde_change=0.2).max_pde_change == 0.2
         assert PhotocurrentODE(params=d).params == PERIPHERAL
 
@@ -207,7 +218,7 @@ class TestDefaults:
         assert PhotocurrentODE("peripheral").params == PERIPHERAL
         assert PhotocurrentODE(params=PERIPHERAL).params == PERIPHERAL
         assert PhotocurrentODE().params == rt.photocurrent.FOVEAL
-        assert PhotocurrentODE(max_pde_change=None).max_pde_change is None       # None still disables
+        assert PhotocurrentODE(max_pde_change=None).max_pde_change is None  # None still disables
         assert PhotocurrentODE().max_pde_change == PhotocurrentODEDefaults().max_pde_change
         with pytest.raises(ValueError, match="params must be"):
             PhotocurrentODE(PhotocurrentLinearDefaults())

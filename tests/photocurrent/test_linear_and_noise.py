@@ -31,7 +31,7 @@ class TestLinear:
         torch.testing.assert_close(out, torch.full_like(out, float(ss)))
         x[:, 20] = 2e3
         out = lin(x, dt_s=1e-3)
-        assert float((out[:, :21] - float(ss)).abs().max()) < 1e-12       # nothing before the flash ends
+        assert float((out[:, :21] - float(ss)).abs().max()) < 1e-12  # nothing before the flash ends
 
     def test_per_cone_backgrounds(self):
         bgs = torch.tensor([1e2, 1e4], dtype=torch.float64)
@@ -40,8 +40,8 @@ class TestLinear:
         x[:, 30:40] *= 1.05
         out = lin(x, dt_s=1e-3)
         for i in range(2):
-            one = rt.PhotocurrentLinear("foveal", float(bgs[i]))(x[..., i:i + 1], dt_s=1e-3)
-            torch.testing.assert_close(out[..., i:i + 1], one)
+            one = rt.PhotocurrentLinear("foveal", float(bgs[i]))(x[..., i : i + 1], dt_s=1e-3)
+            torch.testing.assert_close(out[..., i : i + 1], one)
 
 
 class TestNoise:
@@ -56,7 +56,7 @@ class TestNoise:
         est = pgram.mean(0)
         ref = noise_psd_pa2_per_hz(f)
         band = (f > 5) & (f < 0.4 / (2 * dt)) & (ref > 1e-6 * ref[0])
-        ratio = (est[band] / ref[band])
+        ratio = est[band] / ref[band]
         # smooth over 8 neighbouring bins as well
         assert abs(float(ratio.mean()) - 1) < 0.05
         assert float((ratio.unfold(0, 8, 8).mean(1) - 1).abs().max()) < 0.2
@@ -78,3 +78,14 @@ class TestNoise:
         clean = rt.PhotocurrentODE()(rate, dt_s=1e-3)
         noisy = rt.PhotocurrentODE(noise=True)(rate, dt_s=1e-3, generator=torch.Generator().manual_seed(5))
         torch.testing.assert_close(noisy - clean, a)
+
+
+def test_noise_follows_the_device(device):
+    # drawn on the output's device (or the generator's), seeded draws repeat
+    from retinatorch.photocurrent.noise import photocurrent_noise
+
+    g = lambda: torch.Generator(device=device).manual_seed(3)  # noqa: E731
+    a = photocurrent_noise((2, 64, 3), dt_s=1e-3, generator=g(), device=device)
+    b = photocurrent_noise((2, 64, 3), dt_s=1e-3, generator=g(), device=device)
+    assert a.device.type == device.type and torch.equal(a, b)
+    assert torch.isfinite(a).all()

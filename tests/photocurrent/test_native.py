@@ -3,6 +3,7 @@
 References: the torch implementation of the same scheme (eager), which the other tests hold to LSODA, and
 LSODA itself (tests/photocurrent/reference.py) where the kernel decides substeps per cone.
 """
+
 import ctypes
 import os
 import stat
@@ -22,9 +23,9 @@ from retinatorch.photocurrent.solvers import _CONSTANTS, _chunk, _step, _step_co
 from .conftest import NO_COMPILER, has_compiler
 from .reference import reference_current
 
-DARK = -0.02 * 20.5 ** 3 / 2
+DARK = -0.02 * 20.5**3 / 2
 
-pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")    # a failed build must not pass silently
+pytestmark = pytest.mark.filterwarnings("error::RuntimeWarning")  # a failed build must not pass silently
 
 
 @pytest.fixture(scope="module")
@@ -33,9 +34,10 @@ def native_ode():
         pytest.skip(NO_COMPILER)
     ode = rt.PhotocurrentODE(params="foveal", backend="native")
     with torch.no_grad():
-        ode(torch.ones(1, 2, 1), dt_s=1e-3)                  # built lazily, on the first call it serves
-    assert ode.backend_in_use == "native" and isinstance(ode._native, ExponentialKernel), \
+        ode(torch.ones(1, 2, 1), dt_s=1e-3)  # built lazily, on the first call it serves
+    assert ode.backend_in_use == "native" and isinstance(ode._native, ExponentialKernel), (
         "the kernel must build where a compiler is found"
+    )
     return ode
 
 
@@ -96,7 +98,7 @@ class TestAgainstTorchPath:
         rate = torch.logspace(0, 7, 400, dtype=torch.float64).reshape(1, 1, -1).expand(1, 50, -1).contiguous()
         rate[:, 25:] *= 1.05
         state = native_ode.steady_state(rate[:, 0])[0].clone()
-        state[0, 300:, 1] = 1e-3                         # the last 100 cones (all in the second block)
+        state[0, 300:, 1] = 1e-3  # the last 100 cones (all in the second block)
         eager = _eager()
         for initial in ("steady", state):
             with torch.no_grad():
@@ -119,8 +121,9 @@ class TestAgainstTorchPath:
             onsets[:, 100:] *= 100
             with torch.no_grad():
                 for x, ref in ((rate, ode(rate, dt_s=1e-3)), (onsets, native_ode(onsets, dt_s=1e-3))):
-                    ours = exponential_integrate(ode.rhs, ode.rhs.steady_state(x[:, 0]), x, 1e-3, time_dim=1,
-                                                 native=kernel)
+                    ours = exponential_integrate(
+                        ode.rhs, ode.rhs.steady_state(x[:, 0]), x, 1e-3, time_dim=1, native=kernel
+                    )
                     torch.testing.assert_close(ours, ref, rtol=0, atol=atol)
 
     def test_compiled_chunk_path_agrees(self, native_ode):
@@ -134,9 +137,15 @@ class TestAgainstTorchPath:
         kernel = load_exponential_kernel(3, 4)
         with torch.no_grad():
             a = exponential_integrate(ode.rhs, state0, rate, 1e-3, time_dim=1, native=kernel)
-            b = exponential_integrate(ode.rhs, state0, rate, 1e-3, time_dim=1,
-                                      chunk_fn=torch.compile(_chunk, dynamic=False),
-                                      step_fn=torch.compile(_step, dynamic=False))
+            b = exponential_integrate(
+                ode.rhs,
+                state0,
+                rate,
+                1e-3,
+                time_dim=1,
+                chunk_fn=torch.compile(_chunk, dynamic=False),
+                step_fn=torch.compile(_step, dynamic=False),
+            )
         assert float((a - b).abs().max()) < 0.005 * abs(DARK)
 
     def test_gradients_take_the_torch_path(self, native_ode):
@@ -222,7 +231,7 @@ class TestNumerics:
         rate[2, 20:] = 1e7
         with torch.no_grad():
             batched = native_ode(rate, dt_s=1e-3)
-            singles = torch.cat([native_ode(rate[i:i + 1], dt_s=1e-3) for i in range(3)])
+            singles = torch.cat([native_ode(rate[i : i + 1], dt_s=1e-3) for i in range(3)])
         torch.testing.assert_close(batched, singles, rtol=1e-14, atol=1e-12)
 
     @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -235,7 +244,7 @@ class TestNumerics:
             with torch.no_grad():
                 out = native_ode(rate, dt_s=dt, initial="dark")
             assert torch.isfinite(out).all(), dt
-            assert float(out.max()) <= 0 and float(out.min()) >= DARK * 1.5   # currents stay physical
+            assert float(out.max()) <= 0 and float(out.min()) >= DARK * 1.5  # currents stay physical
 
     def test_dark_and_steady_fixed_points(self, native_ode):
         # the kernel keeps fixed points (the scheme does exactly): 1 s at constant input stays put
@@ -331,11 +340,14 @@ class TestVersion:
         # one place: native.KERNEL_VERSION, passed as -DRETINATORCH_KERNEL_VERSION and returned by the library
         assert native_ode._native._lib.retinatorch_kernel_version() == native.KERNEL_VERSION
         assert f"-DRETINATORCH_KERNEL_VERSION={native.KERNEL_VERSION}" in native._flags(3, 4)
-        assert native.KERNEL_VERSION >= 5          # 5: constants passed by name
+        assert native.KERNEL_VERSION >= 5  # 5: constants passed by name
 
     def test_source_needs_the_version_macro(self, native_ode):
         source = native._SOURCE
         assert "return RETINATORCH_KERNEL_VERSION;" in source.read_text()
-        proc = subprocess.run([native._compiler(), "-fsyntax-only", "-std=c++17", "-DHILL_H=3", "-DHILL_N=4",
-                               str(source)], capture_output=True, text=True)
+        proc = subprocess.run(
+            [native._compiler(), "-fsyntax-only", "-std=c++17", "-DHILL_H=3", "-DHILL_N=4", str(source)],
+            capture_output=True,
+            text=True,
+        )
         assert proc.returncode != 0 and "RETINATORCH_KERNEL_VERSION" in proc.stderr

@@ -5,6 +5,7 @@ Most tests copy the kernel built once for the package (conftest ``built_kernel``
 (a path never loaded in this process) and stand a copy in for the compiler (``fast_build``); one rebuild is
 real. Reference: the eager torch path, which the other tests hold to LSODA.
 """
+
 import json
 import os
 import stat
@@ -54,7 +55,7 @@ class TestFolder:
         monkeypatch.delenv("XDG_CACHE_HOME")
         monkeypatch.setenv("HOME", str(tmp_path / "home"))
         assert kernel_cache_dir() == tmp_path / "home" / ".cache" / "retinatorch"
-        monkeypatch.setattr(native.os.path, "expanduser", lambda p: p)     # no HOME, no password entry
+        monkeypatch.setattr(native.os.path, "expanduser", lambda p: p)  # no HOME, no password entry
         assert kernel_cache_dir() is None
 
     def test_created_private_with_its_parents(self, monkeypatch, tmp_path):
@@ -69,8 +70,11 @@ class TestFolder:
         kernel = load_exponential_kernel(3, 4)
         assert isinstance(kernel, ExponentialKernel) and len(fast_build.calls) == 1
         manifest = json.loads(kernel.path.with_suffix(".json").read_text())
-        assert manifest == {"kernel_version": native.KERNEL_VERSION, "sha256": native._sha256(kernel.path),
-                            "key": kernel.path.stem.rsplit("_", 1)[1]}
+        assert manifest == {
+            "kernel_version": native.KERNEL_VERSION,
+            "sha256": native._sha256(kernel.path),
+            "key": kernel.path.stem.rsplit("_", 1)[1],
+        }
         assert _mode(kernel.path) & 0o077 == 0 and _mode(kernel.path.with_suffix(".json")) & 0o022 == 0
         assert sorted(os.listdir(tmp_path)) == sorted([kernel.path.name, kernel.path.with_suffix(".json").name])
 
@@ -86,7 +90,7 @@ class TestFolder:
         assert folder.parent == Path(tempfile.gettempdir()) and folder.name.startswith("retinatorch-")
         assert folder.name != f"retinatorch-{os.getuid()}" and _mode(folder) == 0o700
         assert os.lstat(folder).st_uid == os.getuid()
-        assert load_exponential_kernel(3, 4).path.parent == folder          # one folder per process
+        assert load_exponential_kernel(3, 4).path.parent == folder  # one folder per process
 
 
 class TestRefused:
@@ -94,7 +98,7 @@ class TestRefused:
 
     def _refused(self, match):
         rate = _rate()
-        ode = rt.PhotocurrentODE("foveal")                 # auto: silent about its fallbacks, not about these
+        ode = rt.PhotocurrentODE("foveal")  # auto: silent about its fallbacks, not about these
         with pytest.warns(RuntimeWarning, match=match):
             out = ode(rate, dt_s=1e-3)
         assert ode.backend_in_use == "eager"
@@ -106,7 +110,7 @@ class TestRefused:
         os.chmod(folder, 0o770)
         monkeypatch.setenv("RETINATORCH_CACHE_DIR", str(folder))
         self._refused("cache is refused.*group- or world-writable")
-        assert os.listdir(folder) == []                    # nothing built there
+        assert os.listdir(folder) == []  # nothing built there
 
     def test_symlinked_folder(self, monkeypatch, tmp_path):
         (tmp_path / "real").mkdir(mode=0o700)
@@ -198,8 +202,9 @@ class TestRebuilt:
         src = tmp_path / "stub.cpp"
         src.write_text(f'extern "C" int retinatorch_kernel_version() {{ return {native.KERNEL_VERSION}; }}\n')
         stub = tmp_path / "stub.so"
-        proc = subprocess.run(["sh", "-c", f'"{native._compiler()}" -shared -fPIC "{src}" -o "{stub}"'],
-                              capture_output=True, text=True)          # through sh: fast_build lets it run
+        proc = subprocess.run(
+            ["sh", "-c", f'"{native._compiler()}" -shared -fPIC "{src}" -o "{stub}"'], capture_output=True, text=True
+        )  # through sh: fast_build lets it run
         assert proc.returncode == 0, proc.stderr
         os.replace(stub, so)
         info = json.loads(manifest.read_text())
@@ -233,7 +238,7 @@ class TestRebuilt:
         with pytest.warns(RuntimeWarning, match="rebuilt in .* is unusable"):
             assert load_exponential_kernel(3, 4) is None
         with warnings.catch_warnings():
-            warnings.simplefilter("error")             # auto: silent
+            warnings.simplefilter("error")  # auto: silent
             assert load_exponential_kernel(3, 4, warn=False) is None
             ode = rt.PhotocurrentODE("foveal")
             rate = _rate()
@@ -250,4 +255,4 @@ class TestRebuilt:
         monkeypatch.setenv("RETINATORCH_CACHE_DIR", str(tmp_path / "cache"))
         with pytest.warns(RuntimeWarning, match="exited with 3: broken"):
             assert load_exponential_kernel(3, 4) is None
-        assert [p for p in os.listdir(tmp_path / "cache")] == []          # no partial files left
+        assert [p for p in os.listdir(tmp_path / "cache")] == []  # no partial files left

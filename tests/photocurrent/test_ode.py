@@ -4,6 +4,7 @@ test needs gradients or substeps).
 
 References: scipy's LSODA at rtol 1e-10 (tests/photocurrent/reference.py); the eager path for the other backends.
 """
+
 import functools
 import math
 
@@ -16,7 +17,7 @@ from retinatorch.photocurrent import FOVEAL, BiophysicalRHS
 
 from .reference import reference_current
 
-DARK = -FOVEAL.k * FOVEAL.g_dark ** FOVEAL.h / 2       # -86.15 pA
+DARK = -FOVEAL.k * FOVEAL.g_dark**FOVEAL.h / 2  # -86.15 pA
 
 
 @functools.cache
@@ -34,8 +35,12 @@ class TestSteadyState:
         # −k g_dark^h / 2 exactly; the dark state is (0, η/φ, c_dark, c_dark, g_dark)
         assert abs(float(current) - ode.dark_current_pa()) < 1e-12 and abs(ode.dark_current_pa() + 86.15125) < 1e-9
         p = ode.params
-        torch.testing.assert_close(state, torch.tensor([0.0, p.eta / p.phi, p.c_dark, p.c_dark, p.g_dark],
-                                                       dtype=torch.float64), rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(
+            state,
+            torch.tensor([0.0, p.eta / p.phi, p.c_dark, p.c_dark, p.g_dark], dtype=torch.float64),
+            rtol=1e-12,
+            atol=1e-12,
+        )
 
     @pytest.mark.parametrize("params", ["foveal", "peripheral"])
     def test_fixed_point_stays_put(self, params, backend):
@@ -85,9 +90,16 @@ class TestSteadyState:
 
 
 class TestAgainstReference:
-    @pytest.mark.parametrize("params,bg,step", [("foveal", 0.0, 1e4), ("foveal", 1e2, 1e6),
-                                                ("foveal", 1e4, 1e7), ("peripheral", 0.0, 1e7),
-                                                ("peripheral", 1e3, 1e5)])
+    @pytest.mark.parametrize(
+        "params,bg,step",
+        [
+            ("foveal", 0.0, 1e4),
+            ("foveal", 1e2, 1e6),
+            ("foveal", 1e4, 1e7),
+            ("peripheral", 0.0, 1e7),
+            ("peripheral", 1e3, 1e5),
+        ],
+    )
     def test_steps(self, params, bg, step, backend):
         # within 0.5% of the dark current of LSODA at rtol 1e-10 (the issue's accuracy goal), at dt = 1 ms
         T, dt = 160, 1e-3
@@ -118,7 +130,7 @@ class TestAgainstReference:
             ode = rt.PhotocurrentODE(params="foveal", substeps=sub, max_pde_change=None, backend=torch_backend)
             ours = ode(torch.tensor(rate).reshape(1, T, 1), dt_s=dt)[0, :, 0].numpy()
             errs.append(np.abs(ours - ref).max())
-        assert errs[0] / errs[1] > 3 and errs[1] / errs[2] > 3          # ~4x per halving
+        assert errs[0] / errs[1] > 3 and errs[1] / errs[2] > 3  # ~4x per halving
 
     def test_torchdiffeq_methods(self):
         # torchdiffeq's adaptive dopri5 at tight tolerance and rk4 at a small step agree with the reference
@@ -147,7 +159,7 @@ class TestNumerics:
         rate = torch.rand(3, 120, 4, dtype=torch.float64) * 1e5
         out = ode(rate, dt_s=1e-3)
         for i in range(3):
-            torch.testing.assert_close(out[i:i + 1], ode(rate[i:i + 1], dt_s=1e-3), rtol=1e-12, atol=1e-12)
+            torch.testing.assert_close(out[i : i + 1], ode(rate[i : i + 1], dt_s=1e-3), rtol=1e-12, atol=1e-12)
 
     def test_float32_vs_float64(self, backend):
         ode = rt.PhotocurrentODE(backend=backend)
@@ -163,8 +175,8 @@ class TestNumerics:
     def test_extremes_finite_with_gradients(self, dtype, torch_backend):
         rate = torch.zeros(1, 400, 5, dtype=dtype)
         rate[:, :, 1] = 1e8
-        rate[:, 100:, 2] = 1e8                      # a step from darkness to 1e8
-        rate[:, 100:105, 3] = 1e7                   # a bright flash
+        rate[:, 100:, 2] = 1e8  # a step from darkness to 1e8
+        rate[:, 100:105, 3] = 1e7  # a bright flash
         rate[:, :, 4] = torch.linspace(0, 1e7, 400, dtype=dtype)
         rate.requires_grad_(True)
         out = rt.PhotocurrentODE(backend=torch_backend)(rate, dt_s=1e-3)
@@ -200,8 +212,10 @@ class TestNumerics:
         (g,) = torch.autograd.grad(cur, x)
         h = 1.0
         f64 = dict(dtype=torch.float64)
-        fd = (float(ode.steady_state(torch.tensor(2e3 + h, **f64))[1])
-              - float(ode.steady_state(torch.tensor(2e3 - h, **f64))[1])) / (2 * h)
+        fd = (
+            float(ode.steady_state(torch.tensor(2e3 + h, **f64))[1])
+            - float(ode.steady_state(torch.tensor(2e3 - h, **f64))[1])
+        ) / (2 * h)
         assert abs(float(g) - fd) < 1e-6 * abs(fd)
 
     def test_adjoint_equals_direct(self):
@@ -250,10 +264,15 @@ class TestNumerics:
 
 
 class TestBadInput:
-    @pytest.mark.parametrize("rate,match", [
-        (-torch.ones(1, 5, 2), ">= 0"), (torch.full((1, 5, 2), float("nan")), "finite"),
-        (torch.full((1, 5, 2), float("inf")), "finite"), (torch.ones(5, 2), r"\(B, T, N\)"),
-    ])
+    @pytest.mark.parametrize(
+        "rate,match",
+        [
+            (-torch.ones(1, 5, 2), ">= 0"),
+            (torch.full((1, 5, 2), float("nan")), "finite"),
+            (torch.full((1, 5, 2), float("inf")), "finite"),
+            (torch.ones(5, 2), r"\(B, T, N\)"),
+        ],
+    )
     def test_rate(self, rate, match, backend):
         with pytest.raises(ValueError, match=match):
             rt.PhotocurrentODE(backend=backend)(rate, dt_s=1e-3)
@@ -297,8 +316,21 @@ class TestDerivedState:
             a.rhs.gain.fill_(20.0)
         assert a.params.gain == 20.0
         rate = torch.full((1, 30, 2), 1e3, dtype=torch.float64)
-        ref = rt.PhotocurrentODE(params=rt.photocurrent.PhotocurrentParams().replace(
-            sigma=10.0, eta=700.0, beta=5.0, gain=20.0), backend="eager")(rate, dt_s=1e-3)
+        ref = rt.PhotocurrentODE(
+            params=rt.photocurrent.PhotocurrentParams().replace(sigma=10.0, eta=700.0, beta=5.0, gain=20.0),
+            backend="eager",
+        )(rate, dt_s=1e-3)
         torch.testing.assert_close(a(rate, dt_s=1e-3), ref, rtol=1e-13, atol=0)
         for other in (copy.deepcopy(a), pickle.loads(pickle.dumps(a))):
             torch.testing.assert_close(other(rate, dt_s=1e-3), ref, rtol=1e-13, atol=0)
+
+
+def test_eager_path_follows_the_device(device):
+    # every backend-independent op follows the input's device; the result equals the CPU's (round-off)
+    ode = rt.PhotocurrentODE(params="foveal", backend="eager")
+    rate = torch.full((1, 40, 3), 1e3, dtype=torch.float64)
+    rate[:, 20:] = 1e5
+    ref = ode(rate, dt_s=1e-3)
+    out = ode.to(device)(rate.to(device), dt_s=1e-3)
+    assert out.device.type == device.type and ode.backend_in_use == "eager"
+    torch.testing.assert_close(out.cpu(), ref, rtol=1e-10, atol=1e-10)

@@ -41,11 +41,13 @@ class TestDisplayData:
 
     def test_user_display_validation(self):
         with pytest.raises(ValueError, match=r"spd_w_sr_m2_nm must have shape \(P, 3\)"):
-            rt.Display(name="x", wavelengths_nm=[400, 500, 600], spd_w_sr_m2_nm=torch.ones(3, 4),
-                       gamma=torch.linspace(0, 1, 8))
+            rt.Display(
+                name="x", wavelengths_nm=[400, 500, 600], spd_w_sr_m2_nm=torch.ones(3, 4), gamma=torch.linspace(0, 1, 8)
+            )
         with pytest.raises(ValueError, match="gamma must lie in"):
-            rt.Display(name="x", wavelengths_nm=[400, 500, 600], spd_w_sr_m2_nm=torch.ones(3, 3),
-                       gamma=torch.linspace(0, 2, 8))
+            rt.Display(
+                name="x", wavelengths_nm=[400, 500, 600], spd_w_sr_m2_nm=torch.ones(3, 3), gamma=torch.linspace(0, 2, 8)
+            )
 
     def test_matches_shared_export(self, shared_isetbio):
         # The converted tables carry the ISETBio numbers unchanged.
@@ -85,30 +87,37 @@ class TestDisplayToSpectral:
         # export (float64, same DAC rounding): agreement to round-off (1e-12 relative).
         g = torch.Generator().manual_seed(1)
         rgb = torch.rand(1, 3, 6, 5, generator=g, dtype=torch.float64)
-        wave, ref = isetbio_scene_from_file(rgb[0].permute(1, 2, 0).numpy(),
-                                            shared_isetbio / "displays" / f"{name}_spd.csv",
-                                            shared_isetbio / "displays" / f"{name}_gamma.csv",
-                                            mean_luminance=50.0,
-                                            vlambda_csv=shared_isetbio / "luminosity_Vlambda_energy.csv")
-        layer = rt.DisplayToSpectral(name, wavelengths_nm=torch.as_tensor(wave), dac_quantization=True,
-                                     mean_luminance_cd_m2=50.0)
+        wave, ref = isetbio_scene_from_file(
+            rgb[0].permute(1, 2, 0).numpy(),
+            shared_isetbio / "displays" / f"{name}_spd.csv",
+            shared_isetbio / "displays" / f"{name}_gamma.csv",
+            mean_luminance=50.0,
+            vlambda_csv=shared_isetbio / "luminosity_Vlambda_energy.csv",
+        )
+        layer = rt.DisplayToSpectral(
+            name, wavelengths_nm=torch.as_tensor(wave), dac_quantization=True, mean_luminance_cd_m2=50.0
+        )
         out = layer(rgb)[0].permute(1, 2, 0).numpy()
         # ISETBio's V(λ) (luminosity.mat) and colour-science's CIE 1924 V(λ) differ by up to 6e-5
         # relative (547 nm), which moves the mean-luminance scale factor by ~2e-5: rtol 1e-4.
         np.testing.assert_allclose(out, ref, rtol=1e-4, atol=1e-9 * ref.max())
         # without the luminance scaling the two agree to round-off
-        _, ref0 = isetbio_scene_from_file(rgb[0].permute(1, 2, 0).numpy(),
-                                          shared_isetbio / "displays" / f"{name}_spd.csv",
-                                          shared_isetbio / "displays" / f"{name}_gamma.csv")
+        _, ref0 = isetbio_scene_from_file(
+            rgb[0].permute(1, 2, 0).numpy(),
+            shared_isetbio / "displays" / f"{name}_spd.csv",
+            shared_isetbio / "displays" / f"{name}_gamma.csv",
+        )
         layer0 = rt.DisplayToSpectral(name, wavelengths_nm=torch.as_tensor(wave), dac_quantization=True)
         np.testing.assert_allclose(layer0(rgb)[0].permute(1, 2, 0).numpy(), ref0, rtol=1e-12, atol=1e-12 * ref0.max())
 
     def test_without_quantization_close_to_isetbio(self, shared_isetbio):
         # Interpolating the gamma table instead of rounding moves values by < one table step.
         rgb = torch.rand(1, 3, 4, 4, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
-        wave, ref = isetbio_scene_from_file(rgb[0].permute(1, 2, 0).numpy(),
-                                            shared_isetbio / "displays" / "LCD-Apple_spd.csv",
-                                            shared_isetbio / "displays" / "LCD-Apple_gamma.csv")
+        wave, ref = isetbio_scene_from_file(
+            rgb[0].permute(1, 2, 0).numpy(),
+            shared_isetbio / "displays" / "LCD-Apple_spd.csv",
+            shared_isetbio / "displays" / "LCD-Apple_gamma.csv",
+        )
         out = rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=torch.as_tensor(wave))(rgb)
         np.testing.assert_allclose(out[0].permute(1, 2, 0).numpy(), ref, rtol=5e-3, atol=1e-3 * ref.max())
 
@@ -117,6 +126,7 @@ class TestDisplayToSpectral:
         # calibration's own 4 nm samples (colour interpolates them to 1 nm with its own scheme).
         # Different grids and interpolators: agree to 0.2%.
         import colour
+
         d = rt.Display.load("LCD-Apple")
         wl = rt.wavelengths_nm(380, 780, 1)
         rad = rt.DisplayToSpectral(d, wavelengths_nm=wl)(torch.ones(1, 3, 1, 1, dtype=torch.float64))
@@ -149,7 +159,7 @@ class TestDisplayToSpectral:
         rgb = torch.rand(4, 3, 5, 6, dtype=torch.float64)
         out = layer(rgb)
         for i in range(4):
-            torch.testing.assert_close(out[i:i + 1], layer(rgb[i:i + 1]), rtol=1e-14, atol=0)
+            torch.testing.assert_close(out[i : i + 1], layer(rgb[i : i + 1]), rtol=1e-14, atol=0)
 
     def test_float32_vs_float64(self):
         layer = rt.DisplayToSpectral("OLED-Sony", wavelengths_nm=WL, mean_luminance_cd_m2=100.0)
@@ -186,13 +196,16 @@ class TestDisplayToSpectral:
         assert {"wavelengths_nm", "spd_quanta", "gamma", "ambient_quanta"} <= set(layer.state_dict())
         assert layer.to(torch.float32).spd_quanta.dtype == torch.float32
 
-    @pytest.mark.parametrize("bad,match", [
-        (torch.full((1, 3, 2, 2), float("nan")), "finite"),
-        (torch.full((1, 3, 2, 2), 1.5), r"lie in \[0.0, 1.0\]"),
-        (torch.full((1, 3, 2, 2), -0.1), r"lie in \[0.0, 1.0\]"),
-        (torch.rand(3, 2, 2), "4 dims"),
-        (torch.rand(1, 2, 2, 2), "3 channels"),
-    ])
+    @pytest.mark.parametrize(
+        "bad,match",
+        [
+            (torch.full((1, 3, 2, 2), float("nan")), "finite"),
+            (torch.full((1, 3, 2, 2), 1.5), r"lie in \[0.0, 1.0\]"),
+            (torch.full((1, 3, 2, 2), -0.1), r"lie in \[0.0, 1.0\]"),
+            (torch.rand(3, 2, 2), "4 dims"),
+            (torch.rand(1, 2, 2, 2), "3 channels"),
+        ],
+    )
     def test_bad_input(self, bad, match):
         layer = rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=WL)
         with pytest.raises(ValueError, match=match):
@@ -216,6 +229,7 @@ class TestNaturalDisplay:
         # colour-science's sRGB -> XYZ (IEC 61966-2-1 decoding and matrix) is the independent reference:
         # the construction makes them equal up to float64 round-off, at any grid it is built on.
         import colour
+
         wl = rt.wavelengths_nm(400, 700, step)
         layer = rt.DisplayToSpectral("natural", wavelengths_nm=wl)
         rgb = torch.rand(2, 3, 5, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
@@ -273,24 +287,26 @@ class TestDerivedState:
     def test_legacy_state_dict_without_extra_state(self):
         a = rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=WL)
         sd = {k: v for k, v in a.state_dict().items() if k != "_extra_state"}
-        a.load_state_dict(sd)                                             # strict: still loads
+        a.load_state_dict(sd)  # strict: still loads
 
     def test_in_place_edit_and_mean_luminance(self):
         a = rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=WL, mean_luminance_cd_m2=50.0)
         rgb = torch.rand(1, 3, 8, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
         a(rgb)
         with torch.no_grad():
-            a.spd_quanta[0].mul_(3.0)                                     # a brighter red primary
+            a.spd_quanta[0].mul_(3.0)  # a brighter red primary
         out = a(rgb)
         # the mean-luminance scaling follows the edited primaries: still 50 cd/m² (CIE V(λ) via colour-science)
-        torch.testing.assert_close(rt.luminance_cd_m2(out, WL).mean(), torch.tensor(50.0, dtype=torch.float64),
-                                   rtol=1e-12, atol=0)
+        torch.testing.assert_close(
+            rt.luminance_cd_m2(out, WL).mean(), torch.tensor(50.0, dtype=torch.float64), rtol=1e-12, atol=0
+        )
 
     def test_luminance_scale_equals_functional_path(self):
         a = rt.DisplayToSpectral("OLED-Sony", wavelengths_nm=WL, mean_luminance_cd_m2=80.0)
         rgb = torch.rand(3, 3, 8, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
-        ref = rt.scene.display_to_spectral(rgb, a.spd_quanta, a.gamma, a.ambient_quanta, mean_luminance_cd_m2=80.0,
-                                           wavelengths_nm=WL)
+        ref = rt.scene.display_to_spectral(
+            rgb, a.spd_quanta, a.gamma, a.ambient_quanta, mean_luminance_cd_m2=80.0, wavelengths_nm=WL
+        )
         torch.testing.assert_close(a(rgb), ref, rtol=1e-12, atol=0)
 
     def test_deepcopy_pickle_device(self, device):

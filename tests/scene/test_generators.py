@@ -1,6 +1,3 @@
-import math
-
-import numpy as np
 import pytest
 import torch
 
@@ -36,12 +33,13 @@ class TestHarmonic:
         p = scene.harmonic(16, pixel_size_deg=0.1, cycles_per_deg=[1.0, 2.0, 3.0], contrast=0.5)
         assert p.shape == (3, 1, 16, 16)
         for i, f in enumerate([1.0, 2.0, 3.0]):
-            torch.testing.assert_close(p[i:i + 1], scene.harmonic(16, pixel_size_deg=0.1, cycles_per_deg=f,
-                                                                   contrast=0.5))
+            torch.testing.assert_close(
+                p[i : i + 1], scene.harmonic(16, pixel_size_deg=0.1, cycles_per_deg=f, contrast=0.5)
+            )
 
     def test_gabor_window(self):
         g = scene.gabor(65, pixel_size_deg=0.02, gaussian_sigma_deg=0.1, cycles_per_deg=3, contrast=1.0)
-        assert abs(float(g[0, 0, 0, 0]) - 0.5) < 1e-6        # window ~ exp(-0.64^2*2/0.02) at the corner
+        assert abs(float(g[0, 0, 0, 0]) - 0.5) < 1e-6  # window ~ exp(-0.64^2*2/0.02) at the corner
 
     def test_bad(self):
         with pytest.raises(ValueError, match="mean \\* \\(1 \\+ contrast\\)"):
@@ -62,7 +60,7 @@ class TestOthers:
         # vertical edge through the centre of an even image: left half 0, right half 1
         assert float(e[0, 0, :, :16].max()) == 0.0 and float(e[0, 0, :, 16:].min()) == 1.0
         e5 = scene.slanted_edge(64, angle_deg=5.0, low=0.0, high=1.0)
-        assert abs(float(e5.mean()) - 0.5) < 1e-9          # point-symmetric about the centre
+        assert abs(float(e5.mean()) - 0.5) < 1e-9  # point-symmetric about the centre
 
     def test_checkerboard(self):
         c = scene.checkerboard(8, check_size_px=2)
@@ -79,15 +77,16 @@ class TestOthers:
         # inverse-CDF sampling check: the median radius of p(r) ∝ r^-3 on [r0, r1] is analytic
         r0, r1 = 2.0, 64.0
         u = 0.5
-        median = (r0 ** -2 + u * (r1 ** -2 - r0 ** -2)) ** -0.5
+        median = (r0**-2 + u * (r1**-2 - r0**-2)) ** -0.5
         assert 2.8 < median < 2.9
 
     def test_to_radiance_mean_luminance(self):
         p = scene.harmonic(16, pixel_size_deg=0.1, cycles_per_deg=2, contrast=[0.2, 0.9])
         rad = scene.to_radiance(p, WL, mean_luminance_cd_m2=42.0)
         assert rad.shape == (2, 31, 16, 16)
-        torch.testing.assert_close(rt.luminance_cd_m2(rad, WL).mean(dim=(1, 2)),
-                                   torch.full((2,), 42.0, dtype=torch.float64))
+        torch.testing.assert_close(
+            rt.luminance_cd_m2(rad, WL).mean(dim=(1, 2)), torch.full((2,), 42.0, dtype=torch.float64)
+        )
 
     def test_to_radiance_bad(self):
         with pytest.raises(ValueError, match="zero mean"):
