@@ -230,10 +230,10 @@ class FrontEnd(nn.Module):
         pupil_diameter_mm = optics_defaults.pupil_diameter_mm if pupil_diameter_mm is None else pupil_diameter_mm
         mosaic_center_deg = mosaic_defaults.center_deg if mosaic_center_deg is None else mosaic_center_deg
         seed = mosaic_defaults.seed if seed is None else seed
-        if isinstance(image_size, (int, float)):
-            h, w = int(image_size), int(image_size)
-        else:
-            h, w = (int(v) for v in image_size)
+        size = (image_size, image_size) if isinstance(image_size, (int, float)) else tuple(image_size)
+        if len(size) != 2 or any(isinstance(v, bool) or int(v) != v or int(v) < 2 for v in size):
+            raise ValueError(f"image_size must be an integer >= 2 or (H, W) of them, got {image_size!r}")
+        h, w = (int(v) for v in size)
         fov = _checks.check_positive_scalar(field_of_view_deg, "field_of_view_deg")
         pix = fov / w
         radius = None

@@ -348,3 +348,9 @@ class TestPropertyLowRankEqualsSpectral:
         # amplified by the mean-subtracted convolution (relative to each excitation's size)
         tol = 1e-10 if dtype == torch.float64 else 2e-4
         assert _rel(a.double(), b.double()) < tol
+
+
+@pytest.mark.parametrize("size", [0, 1, (32,), (32, 0), 2.5])
+def test_human_rejects_bad_image_sizes(size):
+    with pytest.raises(ValueError, match="image_size must be"):
+        rt.FrontEnd.human(image_size=size, field_of_view_deg=0.5)

@@ -224,6 +224,8 @@ class WavefrontOptics(nn.Module):
     """Zernike wavefront optics: radiance ``(B, L, H, W)`` -> retinal irradiance ``(B, L, H, W)``.
 
     Args:
+        params: a :class:`WavefrontOpticsDefaults` holding the defaults of every option below (None: the
+            standard ones); an explicit keyword overrides it.
         wavelengths_nm: ``(L,)`` wavelengths of the radiance, nm (the lens table covers 390–830 nm;
             set ``lens_density=0`` to go below 390 nm).
         pixel_size_deg: pixel pitch of the input image, degrees.
@@ -238,6 +240,8 @@ class WavefrontOptics(nn.Module):
         learnable: names among ``("zernike_um", "defocus_diopters", "lens_density")`` to make
             ``nn.Parameter`` s (the PSF is then rebuilt in every forward, differentiably).
         psf_size_px: PSF support K in pixels (odd); default from the blur estimate.
+        psf_radius_factor: PSF support radius beyond the geometric blur, in λ_max/p (module docstring).
+        max_fine_samples: largest fine PSF grid (samples per side) a plan may use; more is an error.
         psf_sampling: ``"area"`` or ``"point"`` (module docstring).
         padding: ``"mean"`` or ``"zero"``.
         object_distance_m: object distance for the magnification term (None: at infinity).
@@ -670,7 +674,10 @@ class WavefrontOptics(nn.Module):
     def fft_shape(self, image_size, psf_size_px: int | None = None) -> tuple:
         """``(Hp, Wp)``: the padded FFT grid an ``(H, W)`` image is convolved on (:func:`padded_fft_size` of each
         side with the PSF support ``psf_size_px``, default this layer's)."""
-        h, w = (int(v) for v in image_size)
+        size = tuple(image_size) if isinstance(image_size, (tuple, list, torch.Size)) else None
+        if size is None or len(size) != 2 or any(int(v) != v or int(v) < 1 for v in size):
+            raise ValueError(f"image_size must be (H, W) with positive integers, got {image_size!r}")
+        h, w = (int(v) for v in size)
         k = self.psf_size_px if psf_size_px is None else int(psf_size_px)
         return padded_fft_size(h, k), padded_fft_size(w, k)
 
@@ -777,10 +784,26 @@ class WavefrontOptics(nn.Module):
         """
         self.check_input(radiance)
         _checks.check_tensor(psf, "psf")
-        if psf.ndim not in (3, 4) or psf.shape[-3] != radiance.shape[1]:
+        b, n_wl = radiance.shape[:2]
+        k = psf.shape[-1]
+        if (
+            psf.ndim not in (3, 4)
+            or psf.shape[-3] != n_wl
+            or psf.shape[-2] != k
+            or k % 2 == 0
+            or (psf.ndim == 4 and psf.shape[0] != b)
+        ):
             raise ValueError(
-                f"psf must be (L, K, K) or (B, L, K, K) with L = {radiance.shape[1]}, got shape {tuple(psf.shape)}"
+                f"psf must be (L, K, K) or (B, L, K, K) with K odd, L = {n_wl} and B = {b} (the radiance's), got "
+                f"shape {tuple(psf.shape)}"
             )
+        if pupil_diameter_mm is not None:
+            pupils = _checks.as_tensor(pupil_diameter_mm, "pupil_diameter_mm", dtype=torch.float64).reshape(-1)
+            if pupils.numel() not in (1, b):
+                raise ValueError(
+                    f"pupil_diameter_mm must be a scalar or ({b},) (one per image), got shape {tuple(pupils.shape)}"
+                )
+            _checks.check_finite_within(pupils, "pupil_diameter_mm", torch.finfo(torch.float64).tiny)
         out = convolve_psf(radiance, psf.to(radiance.dtype), padding=self.padding)
         return out * self._irradiance_scale(radiance, pupil_diameter_mm)
 

@@ -477,3 +477,22 @@ class TestPublicComposition:
         assert rt.WavefrontOptics(params, wavelengths_nm=WL, pixel_size_deg=PIX, lens_density=1.0).lens_density == 1
         with pytest.raises(TypeError, match="params must be a WavefrontOpticsDefaults"):
             rt.WavefrontOptics({"pupil_diameter_mm": 2.0}, wavelengths_nm=WL, pixel_size_deg=PIX)
+
+
+class TestApplyPsfBadInput:
+    @pytest.mark.parametrize("psf_shape", [(WL.numel(), 9, 7), (3, WL.numel(), 9, 9), (WL.numel(), 8, 8), (9, 9)])
+    def test_psf_shapes(self, human, psf_shape):
+        x = torch.rand(2, WL.numel(), 16, 16, dtype=torch.float64)
+        with pytest.raises(ValueError, match="psf must be"):
+            human.apply_psf(x, torch.ones(psf_shape, dtype=torch.float64))
+
+    @pytest.mark.parametrize("pupils,match", [([3.0, 3.0, 3.0], "one per image"), ([3.0, -1.0], "pupil_diameter_mm")])
+    def test_pupils(self, human, pupils, match):
+        x = torch.rand(2, WL.numel(), 16, 16, dtype=torch.float64)
+        with pytest.raises(ValueError, match=match):
+            human.apply_psf(x, human.psf(), pupil_diameter_mm=torch.tensor(pupils))
+
+    @pytest.mark.parametrize("size", [(32,), (-1, 32), (0, 4), 32])
+    def test_fft_shape(self, human, size):
+        with pytest.raises(ValueError, match="image_size must be"):
+            human.fft_shape(size)
