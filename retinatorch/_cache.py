@@ -8,9 +8,10 @@ is used only while every source is the same object at the same version and the e
 image size, ...) is equal; otherwise it is rebuilt. ``Module.to()`` replaces the buffers, so entries are
 rebuilt on the new device or dtype.
 
-Nothing is cached where the value must carry a gradient (a source requires grad and grad mode is on), or
-under ``torch.compile`` (Dynamo does not guard on ``_version``, so a compiled graph could keep a value
-from before an in-place edit): the value is then computed each call. Copies (``copy.deepcopy``,
+Nothing is cached where the value must carry a gradient (a source requires grad and grad mode is on): the
+value is then computed each call. Under ``torch.compile`` the look-up runs eagerly (``torch.compiler.disable``,
+a graph break), because Dynamo does not guard on ``_version``: a check traced into the graph would be frozen
+there, and the graph would keep a value from before an in-place edit. Copies (``copy.deepcopy``,
 ``pickle``) start with an empty cache.
 """
 
@@ -32,6 +33,9 @@ class DerivedCache:
     def __init__(self):
         self._entries: dict = {}
 
+    # run eagerly under torch.compile (a graph break): Dynamo does not guard on ``_version``, so a check traced
+    # into a graph would be frozen there; eagerly it runs on every call and the cached tensor enters the graph
+    @torch.compiler.disable
     def get(
         self, name: str, sources: Sequence[torch.Tensor | None], build: Callable[[], Any], key: Hashable = ()
     ) -> Any:
@@ -43,8 +47,6 @@ class DerivedCache:
             build: computes the value from the current sources.
             key: anything else the value depends on (hashable; dtype, device, sizes).
         """
-        if torch.compiler.is_compiling():
-            return build()
         if torch.is_grad_enabled() and any(s is not None and s.requires_grad for s in sources):
             return build()
         stamp = tuple((s, s._version) if s is not None else (None, None) for s in sources)

@@ -1,7 +1,5 @@
-import ast
 import copy
 import dataclasses
-import importlib
 import inspect
 from pathlib import Path
 
@@ -20,6 +18,8 @@ from retinatorch.augmentation import (
     RandomLuminance,
     RandomLuminanceDefaults,
 )
+
+from .private_access import private_accesses
 
 WL = rt.wavelengths_nm(400, 700, 30)
 WL3 = rt.wavelengths_nm(450, 650, 100)
@@ -331,50 +331,13 @@ class TestPublicInterfaces:
     def test_no_private_attribute_of_another_object(self):
         """augmentation.py reads ``_name`` only on ``self``/``cls``/``super()``, and imports only public names
         (in the source module's ``__all__``, or a submodule; ``_checks`` is the package's shared checks)."""
-        tree = ast.parse(Path(aug_module.__file__).read_text())
-        bad = []
-        for node in ast.walk(tree):
-            if isinstance(node, ast.ImportFrom) and node.level > 0:
-                source = importlib.import_module("." * node.level + (node.module or ""), aug_module.__package__)
-                for alias in node.names:
-                    obj = getattr(source, alias.name)
-                    if inspect.ismodule(obj):
-                        if alias.name.startswith("_") and alias.name != "_checks":
-                            bad.append(f"line {node.lineno}: imports private module {alias.name}")
-                    elif alias.name.startswith("_") or alias.name not in getattr(source, "__all__", [alias.name]):
-                        bad.append(f"line {node.lineno}: imports {alias.name}, not public in {source.__name__}")
-            if isinstance(node, ast.Attribute):
-                name = node.attr
-                if not name.startswith("_") or (name.startswith("__") and name.endswith("__")):
-                    continue
-                v = node.value
-                own = (isinstance(v, ast.Name) and v.id in ("self", "cls")) or (
-                    isinstance(v, ast.Call) and isinstance(v.func, ast.Name) and v.func.id == "super"
-                )
-                if not own:
-                    bad.append(f"line {node.lineno}: {ast.unparse(node)}")
-            if (
-                isinstance(node, ast.Call)
-                and isinstance(node.func, ast.Name)
-                and node.func.id in ("getattr", "hasattr")
-                and len(node.args) > 1
-                and isinstance(node.args[1], ast.Constant)
-                and str(node.args[1].value).startswith("_")
-            ):
-                bad.append(f"line {node.lineno}: {ast.unparse(node)}")
+        bad = private_accesses(Path(aug_module.__file__).read_text(), aug_module.__package__)
         assert not bad, "\n".join(bad)
 
     def test_the_ast_check_catches_the_old_code(self):
         # the check above fails on the pattern issue #13 reported (a guard that it can fail at all)
-        tree = ast.parse("def apply(self, x):\n    o = self.optics\n    o._check_input(x)\n")
-        hits = [
-            n
-            for n in ast.walk(tree)
-            if isinstance(n, ast.Attribute)
-            and n.attr == "_check_input"
-            and not (isinstance(n.value, ast.Name) and n.value.id in ("self", "cls"))
-        ]
-        assert len(hits) == 1
+        old = "from .optics.wavefront_optics import DEFAULTS\ndef apply(self, x):\n    self.optics._check_input(x)\n"
+        assert len(private_accesses(old, aug_module.__package__)) == 2
 
 
 class TestRandomLuminanceState:

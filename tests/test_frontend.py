@@ -175,11 +175,18 @@ class TestConstruction:
         with pytest.raises(ValueError, match="below the smallest measured error"):
             rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5, tolerance=1e-6)
 
-    def test_compile_lowrank(self, fe):
-        # torch.compile on the low-rank path (documented in the README)
+    def test_compile_lowrank(self):
+        # torch.compile on the low-rank path (documented in the README); the cached kernels are looked up eagerly
+        # on every compiled call, so an in-place edit after compilation takes effect there too
+        fe = rt.FrontEnd.human(image_size=48, field_of_view_deg=0.8)
         rgb = torch.rand(1, 3, 48, 48, dtype=torch.float64)
         compiled = torch.compile(fe.excitations)
         torch.testing.assert_close(compiled(rgb), fe(rgb), rtol=1e-9, atol=0)
+        before = compiled(rgb)
+        with torch.no_grad():
+            fe.optics.defocus_diopters.fill_(1.0)
+        after = compiled(rgb)
+        assert _rel(after, fe.forward_spectral(rgb)) < 1e-9 and _rel(after, before) > 1e-3
 
 
 class TestPhotocurrentChoice:
@@ -354,3 +361,17 @@ class TestPropertyLowRankEqualsSpectral:
 def test_human_rejects_bad_image_sizes(size):
     with pytest.raises(ValueError, match="image_size must be"):
         rt.FrontEnd.human(image_size=size, field_of_view_deg=0.5)
+
+
+@pytest.mark.parametrize("module", ["retinatorch.frontend", "retinatorch.evaluate"])
+def test_composition_reads_no_private_member_of_a_stage(module):
+    # FrontEnd read optics._batched_eye, optics._otf_size, sampler._csr_size and imported _padded_size (issue #13)
+    import importlib
+    from pathlib import Path
+
+    from .private_access import private_accesses
+
+    mod = importlib.import_module(module)
+    assert private_accesses(Path(mod.__file__).read_text(), mod.__package__) == []
+    old = "from .optics.wavefront_optics import _padded_size\nx = optics._otf_size\n"
+    assert len(private_accesses(old, "retinatorch")) == 2
