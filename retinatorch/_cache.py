@@ -37,7 +37,14 @@ class DerivedCache:
     # into a graph would be frozen there; eagerly it runs on every call and the cached tensor enters the graph
     @torch.compiler.disable
     def get(
-        self, name: str, sources: Sequence[torch.Tensor | None], build: Callable[[], Any], key: Hashable = ()
+        self,
+        name: str,
+        sources: Sequence[torch.Tensor | None],
+        build: Callable[[], Any],
+        key: Hashable = (),
+        *,
+        values: Callable[[], Hashable] | None = None,
+        relocate: Callable[[Any], Any] | None = None,
     ) -> Any:
         """The value ``build()`` for ``sources`` and ``key``, rebuilt when any source changed.
 
@@ -46,20 +53,29 @@ class DerivedCache:
             sources: the tensors the value derives from (``None`` entries allowed).
             build: computes the value from the current sources.
             key: anything else the value depends on (hashable; dtype, device, sizes).
+            values: for an expensive value, a snapshot of what it depends on (hashable, e.g. the sources'
+                numbers as a tuple). When the sources are new objects or were edited but their snapshot equals
+                the entry's (``.to()`` to another device, an edit that writes the same numbers back), the entry
+                is kept, passed through ``relocate`` (e.g. to the sources' new device), instead of rebuilt.
+            relocate: see ``values`` (default: the value as it is).
         """
         if torch.is_grad_enabled() and any(s is not None and s.requires_grad for s in sources):
             return build()
         stamp = tuple((s, s._version) if s is not None else (None, None) for s in sources)
         entry = self._entries.get(name)
-        if (
-            entry is not None
-            and entry[1] == key
-            and len(entry[0]) == len(stamp)
-            and all(a is b and va == vb for (a, va), (b, vb) in zip(entry[0], stamp))
-        ):
-            return entry[2]
+        if entry is not None and entry[1] == key:
+            old_stamp = entry[0]
+            if len(old_stamp) == len(stamp) and all(a is b and va == vb for (a, va), (b, vb) in zip(old_stamp, stamp)):
+                return entry[2]
+            if values is not None and entry[3] is not None:
+                snapshot = values()
+                if snapshot == entry[3]:
+                    value = entry[2] if relocate is None else relocate(entry[2])
+                    self._entries[name] = (stamp, key, value, snapshot)
+                    return value
+        snapshot = None if values is None else values()
         value = build()
-        self._entries[name] = (stamp, key, value)
+        self._entries[name] = (stamp, key, value, snapshot)
         return value
 
     def clear(self) -> None:

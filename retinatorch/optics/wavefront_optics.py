@@ -662,9 +662,18 @@ class WavefrontOptics(nn.Module):
             "psf",
             self._psf_sources(),
             lambda: self._compute_psf(torch.float64),
-            key=(self._config_key(), self.stiles_crawford_rho, self.psf_sampling),
+            key=(self._config_key(), self.stiles_crawford_rho, self.psf_sampling, self.psf_size_px, self.oversampling),
+            values=self._psf_values,
+            relocate=lambda p: p.to(self.wavelengths_nm.device),
         )
         return psf.to(dtype)
+
+    def _psf_values(self) -> tuple:
+        """What the PSF depends on, as numbers at float32 resolution: a ``.to()`` (another device or dtype) that
+        leaves them unchanged keeps the float64 PSF instead of recomputing it (seconds for fine plans)."""
+        return tuple(
+            tuple(t.detach().to(device="cpu", dtype=torch.float32).flatten().tolist()) for t in self._psf_sources()
+        ) + (tuple(self.zernike_um.shape),)
 
     def psf_fine(self, dtype=torch.float64) -> torch.Tensor:
         """The PSFs at the fine spacing ``fine_spacing_arcmin`` before pixel integration, ``(L, sK, sK)``."""

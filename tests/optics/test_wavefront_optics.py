@@ -496,3 +496,16 @@ class TestApplyPsfBadInput:
     def test_fft_shape(self, human, size):
         with pytest.raises(ValueError, match="image_size must be"):
             human.fft_shape(size)
+
+
+def test_to_another_dtype_keeps_the_float64_psf():
+    # a .to() that leaves the coefficients' numbers unchanged (at float32 resolution) keeps the float64 PSF
+    # (recomputing it costs seconds for fine plans); an edit after it still takes effect
+    o = rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=PIX)
+    before = o.psf()
+    o.to(torch.float32)
+    assert o.psf() is before
+    with torch.no_grad():
+        o.defocus_diopters.fill_(0.5)
+    ref = rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=PIX, defocus_diopters=0.5).psf()
+    assert o.psf().shape == ref.shape and float((o.psf() - ref).abs().max()) < 1e-6 * float(ref.max())
