@@ -12,6 +12,9 @@ from ._version import __version__
 # Input checks: the package-wide switch for the data-dependent checks
 from ._checks import input_checks, input_checks_enabled, set_input_checks
 
+# Derived state: the explicit refresh for edits the version counters cannot see
+from ._cache import clear_derived_state
+
 # Spectral core and colorimetry
 from . import constants, spectral
 from .spectral import (
@@ -67,6 +70,7 @@ __all__ = [
     "input_checks",
     "input_checks_enabled",
     "set_input_checks",
+    "clear_derived_state",
     # spectral core
     "constants",
     "datasets",

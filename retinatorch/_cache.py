@@ -12,7 +12,12 @@ Nothing is cached where the value must carry a gradient (a source requires grad 
 value is then computed each call. Under ``torch.compile`` the look-up runs eagerly (``torch.compiler.disable``,
 a graph break), because Dynamo does not guard on ``_version``: a check traced into the graph would be frozen
 there, and the graph would keep a value from before an in-place edit. Copies (``copy.deepcopy``,
-``pickle``) start with an empty cache.
+``pickle``) start with an empty cache, and a layer's ``.to()`` / ``.float()`` / ``.cuda()`` empties its cache
+(the entries would otherwise keep the old device's tensors alive until the next call).
+
+Edits that bypass the version counter (through ``.data``, a NumPy view, or ``t.data = other``) are not seen:
+edit under ``torch.no_grad()`` instead (``t.copy_(...)``, ``t.fill_(...)``, ``t[...] = ...``), or call
+:func:`clear_derived_state` after such an edit.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from typing import Any, Callable
 
 import torch
 
-__all__ = ["DerivedCache"]
+__all__ = ["DerivedCache", "DerivedStateMixin", "clear_derived_state"]
 
 
 class DerivedCache:
@@ -37,14 +42,7 @@ class DerivedCache:
     # into a graph would be frozen there; eagerly it runs on every call and the cached tensor enters the graph
     @torch.compiler.disable
     def get(
-        self,
-        name: str,
-        sources: Sequence[torch.Tensor | None],
-        build: Callable[[], Any],
-        key: Hashable = (),
-        *,
-        values: Callable[[], Hashable] | None = None,
-        relocate: Callable[[Any], Any] | None = None,
+        self, name: str, sources: Sequence[torch.Tensor | None], build: Callable[[], Any], key: Hashable = ()
     ) -> Any:
         """The value ``build()`` for ``sources`` and ``key``, rebuilt when any source changed.
 
@@ -53,29 +51,21 @@ class DerivedCache:
             sources: the tensors the value derives from (``None`` entries allowed).
             build: computes the value from the current sources.
             key: anything else the value depends on (hashable; dtype, device, sizes).
-            values: for an expensive value, a snapshot of what it depends on (hashable, e.g. the sources'
-                numbers as a tuple). When the sources are new objects or were edited but their snapshot equals
-                the entry's (``.to()`` to another device, an edit that writes the same numbers back), the entry
-                is kept, passed through ``relocate`` (e.g. to the sources' new device), instead of rebuilt.
-            relocate: see ``values`` (default: the value as it is).
         """
         if torch.is_grad_enabled() and any(s is not None and s.requires_grad for s in sources):
             return build()
         stamp = tuple((s, s._version) if s is not None else (None, None) for s in sources)
         entry = self._entries.get(name)
-        if entry is not None and entry[1] == key:
-            old_stamp = entry[0]
-            if len(old_stamp) == len(stamp) and all(a is b and va == vb for (a, va), (b, vb) in zip(old_stamp, stamp)):
-                return entry[2]
-            if values is not None and entry[3] is not None:
-                snapshot = values()
-                if snapshot == entry[3]:
-                    value = entry[2] if relocate is None else relocate(entry[2])
-                    self._entries[name] = (stamp, key, value, snapshot)
-                    return value
-        snapshot = None if values is None else values()
+        if (
+            entry is not None
+            and entry[1] == key
+            and len(entry[0]) == len(stamp)
+            and all(a is b and va == vb for (a, va), (b, vb) in zip(entry[0], stamp))
+        ):
+            return entry[2]
+        self._entries.pop(name, None)  # the old value is freed before the new one is built
         value = build()
-        self._entries[name] = (stamp, key, value, snapshot)
+        self._entries[name] = (stamp, key, value)
         return value
 
     def clear(self) -> None:
@@ -91,3 +81,35 @@ class DerivedCache:
 
     def __deepcopy__(self, memo):
         return DerivedCache()
+
+
+def clear_derived_state(module: torch.nn.Module) -> None:
+    """Drop the derived state (PSFs, OTFs, sampling matrices, kernels) of ``module`` and all its submodules.
+
+    Needed only after an edit the version counters cannot see (through ``.data`` or a NumPy view); every other
+    change is picked up by itself.
+
+    Example:
+        >>> import torch, retinatorch as rt
+        >>> o = rt.WavefrontOptics(wavelengths_nm=torch.tensor([550.0]), pixel_size_deg=1 / 60)
+        >>> o.defocus_diopters.data.fill_(0.5)       # bypasses the version counter
+        tensor(0.5000, dtype=torch.float64)
+        >>> rt.clear_derived_state(o)                 # so the PSF is rebuilt on next use
+    """
+    if not isinstance(module, torch.nn.Module):
+        raise TypeError(f"module must be a torch.nn.Module, got {type(module).__name__}")
+    for m in module.modules():
+        cache = m.__dict__.get("_derived")
+        if isinstance(cache, DerivedCache):
+            cache.clear()
+
+
+class DerivedStateMixin:
+    """For an ``nn.Module`` holding a :class:`DerivedCache` as ``self._derived``: ``.to()``, ``.float()``,
+    ``.cuda()`` and the like empty it (its entries hold the old tensors), so they are rebuilt on the new device."""
+
+    def _apply(self, fn, *args, **kwargs):
+        cache = self.__dict__.get("_derived")
+        if isinstance(cache, DerivedCache):
+            cache.clear()
+        return super()._apply(fn, *args, **kwargs)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import threading
 from collections.abc import Sequence
 
 import torch
@@ -19,6 +20,8 @@ import torch
 __all__ = ["set_input_checks", "input_checks_enabled", "input_checks"]
 
 _INPUT_CHECKS = os.environ.get("RETINATORCH_INPUT_CHECKS", "1").strip().lower() not in ("0", "false", "off", "no")
+#: per-thread overrides set by the :func:`input_checks` context manager (a stack; empty: the process setting)
+_LOCAL = threading.local()
 
 
 def set_input_checks(enabled: bool) -> None:
@@ -40,13 +43,16 @@ def set_input_checks(enabled: bool) -> None:
 
 
 def input_checks_enabled() -> bool:
-    """Whether data-dependent input checks run now (switched on, and not inside ``torch.compile``)."""
-    return _INPUT_CHECKS and not torch.compiler.is_compiling()
+    """Whether data-dependent input checks run now in this thread (the innermost :func:`input_checks` block,
+    else the process setting; never inside ``torch.compile``)."""
+    stack = getattr(_LOCAL, "stack", None)
+    enabled = stack[-1] if stack else _INPUT_CHECKS
+    return enabled and not torch.compiler.is_compiling()
 
 
 @contextlib.contextmanager
 def input_checks(enabled: bool):
-    """Context manager: data-dependent input checks on or off inside the block, restored after it.
+    """Context manager: data-dependent input checks on or off inside the block, in this thread only.
 
     Example:
         >>> import retinatorch as rt
@@ -54,12 +60,14 @@ def input_checks(enabled: bool):
         ...     rt.input_checks_enabled()
         False
     """
-    previous = _INPUT_CHECKS
-    set_input_checks(enabled)
+    if not isinstance(enabled, bool):
+        raise TypeError(f"enabled must be a bool, got {type(enabled).__name__}")
+    stack = _LOCAL.__dict__.setdefault("stack", [])
+    stack.append(enabled)
     try:
         yield
     finally:
-        set_input_checks(previous)
+        stack.pop()
 
 
 def as_tensor(x, name: str, *, dtype=None, device=None) -> torch.Tensor:
@@ -178,3 +186,18 @@ def resolve_defaults(params, cls, **values) -> tuple:
     if not isinstance(params, cls):
         raise TypeError(f"params must be a {cls.__name__} or None, got {type(params).__name__}")
     return params, {name: getattr(params, name) if value is None else value for name, value in values.items()}
+
+
+#: dtypes the spectral stages compute in (photon radiances of ~1e17 overflow float16; the CPU FFTs take no half)
+COMPUTE_DTYPES = (torch.float32, torch.float64)
+
+
+def check_compute_dtype(x: torch.Tensor, name: str) -> torch.Tensor:
+    """TypeError unless ``x`` is float32 or float64 (what the spectral stages compute in)."""
+    if x.dtype not in COMPUTE_DTYPES:
+        raise TypeError(
+            f"{name} is {x.dtype}: retinatorch's spectral stages compute in float32 or float64 (photon radiances of "
+            "~1e17 overflow float16, and the FFTs take no half precision on the CPU): convert it with .float(), "
+            "and keep the layer in float32 or float64"
+        )
+    return x

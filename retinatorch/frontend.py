@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from . import _checks
-from ._cache import DerivedCache
+from ._cache import DerivedCache, DerivedStateMixin
 from .mosaic import ConeMosaic, ConeMosaicDefaults, ConeMosaicSampling
 from .optics import WavefrontOptics, WavefrontOpticsDefaults
 from .photocurrent import PhotocurrentODE
@@ -83,7 +83,7 @@ def _config_for(tolerance: float):
     )
 
 
-class FrontEnd(nn.Module):
+class FrontEnd(DerivedStateMixin, nn.Module):
     """Display -> WavefrontOptics -> ConeMosaicSampling (-> PhotocurrentODE), checked for consistency.
 
     Args:
@@ -311,7 +311,8 @@ class FrontEnd(nn.Module):
 
     # ------------------------------------------------------------------ paths
     def _check_rgb(self, rgb: torch.Tensor):
-        _checks.check_tensor(rgb, "rgb")
+        _checks.check_compute_dtype(_checks.check_tensor(rgb, "rgb"), "rgb")
+        _checks.check_compute_dtype(self.display.spd_quanta, "the display's primaries (after .half()?)")
         if self.image_size is not None and tuple(rgb.shape[-2:]) != tuple(self.image_size):
             raise ValueError(
                 f"rgb must be {self.image_size[0]}x{self.image_size[1]} pixels (the front end's image "

@@ -375,3 +375,40 @@ def test_composition_reads_no_private_member_of_a_stage(module):
     assert private_accesses(Path(mod.__file__).read_text(), mod.__package__) == []
     old = "from .optics.wavefront_optics import _padded_size\nx = optics._otf_size\n"
     assert len(private_accesses(old, "retinatorch")) == 2
+
+
+def test_input_checks_context_is_per_thread():
+    # overlapping blocks in two threads must not leave the checks off, nor switch them off in other threads
+    import threading
+
+    seen = {}
+    inside = threading.Event()
+    leave = threading.Event()
+
+    def worker():
+        with rt.input_checks(False):
+            seen["worker"] = rt.input_checks_enabled()
+            inside.set()
+            leave.wait(5)
+
+    t = threading.Thread(target=worker)
+    t.start()
+    inside.wait(5)
+    seen["main_while_worker_inside"] = rt.input_checks_enabled()
+    with rt.input_checks(False):
+        leave.set()
+        t.join(5)
+    assert seen == {"worker": False, "main_while_worker_inside": True}
+    assert rt.input_checks_enabled()
+
+
+@pytest.mark.parametrize("convert", ["half", "bfloat16"])
+def test_half_precision_is_a_clear_error_not_nan(convert):
+    # fe.half() used to return NaN silently (the photon tables overflow float16)
+    fe = rt.FrontEnd.human(image_size=16, field_of_view_deg=0.25)
+    rgb = torch.rand(1, 3, 16, 16)
+    with pytest.raises(TypeError, match="float32 or float64"):
+        getattr(fe, convert)()(rgb)
+    fe.float()
+    with pytest.raises(TypeError, match="rgb is torch"):
+        fe(getattr(rgb, convert)())

@@ -45,7 +45,7 @@ import torch
 from torch import nn
 
 from .. import _checks
-from .._cache import DerivedCache
+from .._cache import DerivedCache, DerivedStateMixin
 from ..spectral import wavelength_weights_nm
 from .density import mm_per_deg
 from .lattice import ConeMosaic
@@ -103,7 +103,7 @@ def _aperture_points(diam_deg: np.ndarray, pixel_deg: float, aperture: str, para
     return offsets - centroid[owner], owner, w
 
 
-class ConeMosaicSampling(nn.Module):
+class ConeMosaicSampling(DerivedStateMixin, nn.Module):
     """Cone excitations of a :class:`ConeMosaic` viewing retinal irradiance (module docstring).
 
     Args:
@@ -306,7 +306,10 @@ class ConeMosaicSampling(nn.Module):
             )
 
         return self._derived.get(
-            "points", (self.positions_deg, self.aperture_diameter_um), build, key=(self.pixel_size_deg, self.aperture)
+            "points",
+            (self.positions_deg, self.aperture_diameter_um),
+            build,
+            key=(self.pixel_size_deg, self.aperture, self.params),
         )
 
     @property
@@ -330,7 +333,7 @@ class ConeMosaicSampling(nn.Module):
             "csr",
             (self.positions_deg, self.aperture_diameter_um, self.cone_types),
             lambda: self._build_csr(h, w),
-            key=(h, w, self.pixel_size_deg, self.aperture, self.image_center_deg),
+            key=(h, w, self.pixel_size_deg, self.aperture, self.image_center_deg, self.params),
         )
 
     # ------------------------------------------------------------------ geometry
@@ -408,7 +411,7 @@ class ConeMosaicSampling(nn.Module):
 
     # ------------------------------------------------------------------ forward
     def _check_input(self, irradiance):
-        _checks.check_tensor(irradiance, "irradiance")
+        _checks.check_compute_dtype(_checks.check_tensor(irradiance, "irradiance"), "irradiance")
         L = self.wavelengths_nm.numel()
         _checks.check_ndim(irradiance, "irradiance", (4, 5), f"(B, {L}, H, W) or (B, T, {L}, H, W)")
         if irradiance.shape[-3] != L:

@@ -42,7 +42,7 @@ import torch
 from torch import nn
 
 from .. import _checks
-from .._cache import DerivedCache
+from .._cache import DerivedCache, DerivedStateMixin
 from ..datasets import zernike as zdata
 from ..datasets.pigments import lens_unit_density
 from .wavefront import (
@@ -220,7 +220,7 @@ def sample_thibos_zernike(
     return mean.to(device) + z @ factor.T.to(device)
 
 
-class WavefrontOptics(nn.Module):
+class WavefrontOptics(DerivedStateMixin, nn.Module):
     """Zernike wavefront optics: radiance ``(B, L, H, W)`` -> retinal irradiance ``(B, L, H, W)``.
 
     Args:
@@ -663,17 +663,8 @@ class WavefrontOptics(nn.Module):
             self._psf_sources(),
             lambda: self._compute_psf(torch.float64),
             key=(self._config_key(), self.stiles_crawford_rho, self.psf_sampling, self.psf_size_px, self.oversampling),
-            values=self._psf_values,
-            relocate=lambda p: p.to(self.wavelengths_nm.device),
         )
         return psf.to(dtype)
-
-    def _psf_values(self) -> tuple:
-        """What the PSF depends on, as numbers at float32 resolution: a ``.to()`` (another device or dtype) that
-        leaves them unchanged keeps the float64 PSF instead of recomputing it (seconds for fine plans)."""
-        return tuple(
-            tuple(t.detach().to(device="cpu", dtype=torch.float32).flatten().tolist()) for t in self._psf_sources()
-        ) + (tuple(self.zernike_um.shape),)
 
     def psf_fine(self, dtype=torch.float64) -> torch.Tensor:
         """The PSFs at the fine spacing ``fine_spacing_arcmin`` before pixel integration, ``(L, sK, sK)``."""
@@ -757,7 +748,7 @@ class WavefrontOptics(nn.Module):
         """Raise a clear error unless ``radiance`` is a ``(B, L, H, W)`` float tensor this layer can take (its
         wavelength count, finite, non-negative unless ``allow_negative_radiance``; one image per eye for a batch
         of eyes). The value checks follow :func:`retinatorch.set_input_checks`."""
-        _checks.check_tensor(radiance, "radiance")
+        _checks.check_compute_dtype(_checks.check_tensor(radiance, "radiance"), "radiance")
         _checks.check_ndim(radiance, "radiance", 4, f"(B, {self.wavelengths_nm.numel()}, H, W)")
         if radiance.shape[1] != self.wavelengths_nm.numel():
             raise ValueError(

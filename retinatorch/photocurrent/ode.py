@@ -52,7 +52,7 @@ import torch
 from torch import nn
 
 from .. import _checks
-from .._cache import DerivedCache
+from .._cache import DerivedCache, DerivedStateMixin
 from .biophys import PARAM_NAMES, PRESETS, BiophysicalRHS, PhotocurrentParams
 from .native import load_exponential_kernel
 from .noise import photocurrent_noise
@@ -139,7 +139,7 @@ def _integer_exponents(p: PhotocurrentParams) -> bool:
     return all(float(e).is_integer() and 1 <= e <= 8 for e in (p.h, p.n))
 
 
-class PhotocurrentODE(nn.Module):
+class PhotocurrentODE(DerivedStateMixin, nn.Module):
     """Biophysical cone photocurrents (module docstring: model, time grid, methods, backends).
 
     Every keyword left at its default (None) takes its value from :class:`PhotocurrentODEDefaults`: the

@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from .. import _checks
-from .._cache import DerivedCache
+from .._cache import DerivedCache, DerivedStateMixin
 from ..colorimetry import luminance_cd_m2
 from ..constants import MAX_LUMINOUS_EFFICACY_LM_W, METRES_PER_INCH
 from ..datasets import cie, displays as _displays
@@ -252,7 +252,7 @@ def gamma_lookup(values: torch.Tensor, gamma: torch.Tensor, *, dac_quantization:
 
 
 def check_digital_image(rgb, n_primaries: int, name: str = "rgb") -> torch.Tensor:
-    _checks.check_tensor(rgb, name)
+    _checks.check_compute_dtype(_checks.check_tensor(rgb, name), name)
     _checks.check_ndim(rgb, name, 4, f"(B, {n_primaries}, H, W)")
     if rgb.shape[1] != n_primaries:
         raise ValueError(
@@ -322,7 +322,7 @@ class DisplayToSpectralDefaults:
 DEFAULTS = DisplayToSpectralDefaults()
 
 
-class DisplayToSpectral(nn.Module):
+class DisplayToSpectral(DerivedStateMixin, nn.Module):
     r"""RGB digital values on a calibrated display -> spectral radiance (ISETBio ``sceneFromFile``).
 
     Args:

@@ -498,14 +498,27 @@ class TestApplyPsfBadInput:
             human.fft_shape(size)
 
 
-def test_to_another_dtype_keeps_the_float64_psf():
-    # a .to() that leaves the coefficients' numbers unchanged (at float32 resolution) keeps the float64 PSF
-    # (recomputing it costs seconds for fine plans); an edit after it still takes effect
+def test_edits_below_float32_resolution_and_dtype_round_trips_take_effect():
+    # an edit far below float32 resolution still rebuilds the PSF (nothing is compared at reduced precision)
     o = rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=PIX)
     before = o.psf()
-    o.to(torch.float32)
-    assert o.psf() is before
     with torch.no_grad():
-        o.defocus_diopters.fill_(0.5)
+        o.wavelengths_nm.add_(1e-5)
+    fresh = rt.WavefrontOptics(wavelengths_nm=WL + 1e-5, pixel_size_deg=PIX).psf()
+    torch.testing.assert_close(o.psf(), fresh, rtol=0, atol=1e-15)
+    assert float((o.psf() - before).abs().max()) > 0
+
+
+def test_to_empties_the_cache_and_data_edits_need_clear_derived_state():
+    o = rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=PIX)
+    o.psf()
+    o.to(torch.float32)
+    assert len(o._derived) == 0  # no old-device tensors kept alive
+    o.to(torch.float64)
+    o.psf()
+    o.defocus_diopters.data.fill_(0.5)  # invisible to the version counter
+    rt.clear_derived_state(o)
     ref = rt.WavefrontOptics(wavelengths_nm=WL, pixel_size_deg=PIX, defocus_diopters=0.5).psf()
-    assert o.psf().shape == ref.shape and float((o.psf() - ref).abs().max()) < 1e-6 * float(ref.max())
+    torch.testing.assert_close(o.psf(), ref, rtol=0, atol=1e-7)
+    with pytest.raises(TypeError, match="module must be a torch.nn.Module"):
+        rt.clear_derived_state("optics")
