@@ -131,6 +131,13 @@ class ConeMosaic:
                 raise ValueError(f"{name} must have shape ({n},), got {tuple(getattr(self, name).shape)}")
         if n and (int(self.cone_types.min()) < 0 or int(self.cone_types.max()) > 2):
             raise ValueError("cone_types must hold 0 (L), 1 (M) or 2 (S)")
+        for name in ("positions_deg", "eccentricity_deg", "spacing_um", "aperture_diameter_um"):
+            t = getattr(self, name)
+            if n and not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{name} must be finite, got {int((~torch.isfinite(t)).sum())} non-finite values")
+        for name in ("spacing_um", "aperture_diameter_um"):
+            if n and float(getattr(self, name).min()) <= 0:
+                raise ValueError(f"{name} must be > 0, got minimum {float(getattr(self, name).min()):.6g}")
 
     def __len__(self):
         return self.positions_deg.shape[0]

@@ -73,6 +73,8 @@ class ConeMosaicSamplingDefaults:
 
 DEFAULTS = ConeMosaicSamplingDefaults()
 NOISE = ("none", "poisson", "gaussian")
+#: Largest mean (R*) drawn by ``torch.poisson``; above it the counts are N(μ, μ) rounded (``add_noise``).
+POISSON_EXACT_LIMIT = 1e12
 
 
 def _aperture_points(diam_deg: np.ndarray, pixel_deg: float, aperture: str, params=DEFAULTS):
@@ -506,7 +508,17 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
         if self.noise == "none":
             return mean
         if self.noise == "poisson":
-            counts = torch.poisson(mean.detach().clamp(min=0), generator=generator)
+            rate = mean.detach().clamp(min=0)
+            huge = rate > POISSON_EXACT_LIMIT
+            if bool(huge.any()):
+                # torch.poisson overflows its int64 counts near 9.2e18; beyond the limit the Poisson law equals
+                # N(μ, μ) rounded to within its skewness 1/√μ < 1e-6 (and float64 holds no finer counts)
+                exact = torch.poisson(torch.where(huge, torch.zeros_like(rate), rate), generator=generator)
+                eps = torch.randn(rate.shape, generator=generator, dtype=torch.float64, device=rate.device)
+                approx = torch.round(rate.double() + rate.double().sqrt() * eps).clamp(min=0).to(rate.dtype)
+                counts = torch.where(huge, approx, exact)
+            else:
+                counts = torch.poisson(rate, generator=generator)
             return counts + (mean - mean.detach())  # exact integers; gradient of the mean
         eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
         return mean + mean.clamp(min=0).sqrt() * eps

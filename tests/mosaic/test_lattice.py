@@ -159,3 +159,15 @@ class TestBad:
             rt.ConeMosaic.generate(size_deg=20.0, max_cones=1000)
         with pytest.raises(ValueError, match="values must have"):
             rt.ConeMosaic.generate(size_deg=0.2, center_deg=(5, 0)).to_image(torch.zeros(3), 8)
+
+
+@pytest.mark.parametrize("field", ["positions_deg", "aperture_diameter_um"])
+def test_non_finite_mosaic_is_rejected(field):
+    # a ConeMosaic with NaN positions used to be accepted and gave NaN excitations (issue #14)
+    import dataclasses
+
+    m = rt.ConeMosaic.generate(size_deg=0.1)
+    bad = getattr(m, field).clone()
+    bad[0] = float("nan")
+    with pytest.raises(ValueError, match=f"{field} must be finite"):
+        dataclasses.replace(m, **{field: bad})

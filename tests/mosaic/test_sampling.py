@@ -254,3 +254,25 @@ class TestDerivedState:
         assert (
             rt.ConeMosaicSampling(mosaic, params, wavelengths_nm=WL, pixel_size_deg=PIX, noise="none").noise == "none"
         )
+
+
+class TestPoissonBeyondInt64:
+    def test_huge_means_stay_finite_and_poisson_like(self, mosaic):
+        # torch.poisson returned -9.22e18 for means above ~9.2e18 (issue #14); beyond 1e12 the counts are N(μ, μ)
+        # rounded: mean and variance within sampling error (4000 draws: ~5% on the variance)
+        s = sampler(mosaic, noise="poisson")
+        g = torch.Generator().manual_seed(0)
+        mean = torch.full((4000,), 1e20, dtype=torch.float64)
+        counts = s.add_noise(mean, g)
+        assert torch.isfinite(counts).all() and bool((counts >= 0).all())
+        assert abs(float(counts.mean()) / 1e20 - 1) < 1e-9
+        assert abs(float(counts.var()) / 1e20 - 1) < 0.1
+        mixed = torch.tensor([3.0, 1e20], dtype=torch.float64)
+        out = s.add_noise(mixed, torch.Generator().manual_seed(1))
+        assert float(out[0]) == round(float(out[0])) and abs(float(out[1]) / 1e20 - 1) < 1e-8
+
+    def test_ordinary_means_unchanged(self, mosaic):
+        s = sampler(mosaic, noise="poisson")
+        mean = torch.rand(100, dtype=torch.float64) * 1e3
+        expected = torch.poisson(mean, generator=torch.Generator().manual_seed(2))
+        assert torch.equal(s.add_noise(mean, torch.Generator().manual_seed(2)), expected)
