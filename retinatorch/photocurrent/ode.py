@@ -462,10 +462,18 @@ class PhotocurrentODE(DerivedStateMixin, nn.Module):
         # combination of the previous state), so its last row is checked; other methods are checked whole
         checked = out[:, -1] if self.method == "exponential" else out
         if not _checks._all_finite(checked):
+            if self.method == "exponential":  # stable at any step: a non-finite result comes from the input
+                advice = (
+                    "check the rates and the initial state (finite, non-negative, below ~1e300 R*/s) and the parameters"
+                )
+            else:
+                advice = (
+                    "the model is stiff in bright light (explicit steps are unstable above ~1e-4 s at "
+                    "1e6 R*/s): use method='exponential' or a smaller step"
+                )
             raise ValueError(
                 f"method {self.method!r} diverged (non-finite current) at dt_s={dt:g} for rates up to "
-                f"{float(rate.max()):.3g} R*/s: the model is stiff in bright light (explicit steps are "
-                "unstable above ~1e-4 s at 1e6 R*/s); use method='exponential' or a smaller step"
+                f"{float(rate.max()):.3g} R*/s: {advice}"
             )
         if self.noise:
             out = out + photocurrent_noise(

@@ -334,3 +334,14 @@ def test_eager_path_follows_the_device(device):
     out = ode.to(device)(rate.to(device), dt_s=1e-3)
     assert out.device.type == device.type and ode.backend_in_use == "eager"
     torch.testing.assert_close(out.cpu(), ref, rtol=1e-10, atol=1e-10)
+
+
+def test_exponential_method_does_not_advise_itself():
+    # a non-finite result of the exponential method comes from its input: the message says so instead of
+    # telling the user to use method='exponential' (issue #14)
+    ode = rt.PhotocurrentODE(backend="eager")
+    rate = torch.full((1, 10, 2), 1e3, dtype=torch.float64)
+    rate[0, 5, 0] = float("nan")
+    with rt.input_checks(False), pytest.raises(ValueError, match="check the rates") as err:
+        ode(rate, dt_s=1e-3)
+    assert "use method='exponential'" not in str(err.value)
