@@ -3,7 +3,10 @@
 ``python -m retinatorch evaluate --images DIR --out FILE.npz --preset human-2deg --batch-size 8``
 
 - Images are read with Pillow (PNG, JPEG, ...; ``.npy`` files hold one ``(H, W, 3)`` image or a stack
-  ``(N, H, W, 3)`` in [0, 1] or 0..255), converted to RGB in [0, 1] and resized to the preset's size.
+  ``(N, H, W, 3)``, in a folder too: one item per image, named ``file.npy[i]``), converted to RGB in [0, 1] and
+  resized to the preset's size. Pixels are scaled by dtype: uint8 /255, uint16 (16-bit PNGs included) /65535,
+  bool as 0/1, other integers by their dtype's maximum; float images must already lie in [0, 1].
+- A folder with no image (or none readable) is an error (exit status 2), and nothing is written.
 - A file that cannot be read is reported (name and reason) and skipped; the rest are processed.
 - After every batch the results so far go to ``FILE.partial.npz``; a rerun with the same arguments
   resumes from it, and the final ``FILE.npz`` replaces it: ``responses (M, N)`` excitations,
@@ -34,30 +37,69 @@ PRESETS = {
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".gif", ".webp"}
 
 
+def _npy_items(file: Path) -> list:
+    """One item per image in a ``.npy`` file: ``(N, H, W, C)`` is a stack, anything else one image."""
+    try:
+        shape = np.load(file, mmap_mode="r").shape
+    except Exception:  # unreadable: listed once, reported and skipped when loaded
+        return [(file.name, file, None)]
+    if len(shape) == 4:
+        return [(f"{file.name}[{i}]", file, i) for i in range(shape[0])]
+    return [(file.name, file, None)]
+
+
 def list_items(path: Path) -> list:
     """(name, file, index-in-stack or None) for every image under ``path``."""
-    if path.is_file() and path.suffix == ".npy":
-        n = np.load(path, mmap_mode="r").shape[0]
-        return [(f"{path.name}[{i}]", path, i) for i in range(n)]
+    if path.is_file() and path.suffix.lower() == ".npy":
+        return _npy_items(path)
     if not path.is_dir():
         raise ValueError(f"--images must be a folder of images or a .npy stack, got {path}")
-    files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES | {".npy"})
-    return [(p.name, p, None) for p in files]
+    items = []
+    for p in sorted(path.iterdir()):
+        suffix = p.suffix.lower()
+        if suffix == ".npy":
+            items += _npy_items(p)
+        elif suffix in IMAGE_SUFFIXES:
+            items.append((p.name, p, None))
+    return items
 
 
 def _to_float_rgb(a: np.ndarray) -> np.ndarray:
+    """``(H, W, 3)`` float64 in [0, 1], scaled by dtype: uint8 /255, uint16 /65535, bool as 0/1, other integers
+    by their dtype's maximum; floats must already lie in [0, 1]."""
     a = np.asarray(a)
     if a.ndim == 2:
         a = np.repeat(a[..., None], 3, axis=-1)
     if a.ndim != 3 or a.shape[-1] not in (3, 4):
         raise ValueError(f"expected an (H, W, 3) image, got shape {a.shape}")
-    a = a[..., :3].astype(np.float64)
-    return a / 255.0 if a.max() > 1.0 else a
+    a = a[..., :3]
+    if a.dtype == np.bool_:
+        return a.astype(np.float64)
+    if np.issubdtype(a.dtype, np.integer):
+        return a.astype(np.float64) / float(np.iinfo(a.dtype).max)
+    if np.issubdtype(a.dtype, np.floating):
+        a = a.astype(np.float64)
+        lo, hi = float(a.min()), float(a.max())
+        if not (0.0 <= lo and hi <= 1.0):  # also catches NaN
+            raise ValueError(f"float images must lie in [0, 1], got values in [{lo:g}, {hi:g}]")
+        return a
+    raise ValueError(f"unsupported image dtype {a.dtype}")
+
+
+def _pil_to_array(im) -> np.ndarray:
+    """Pixel array of a Pillow image with its bit depth kept (16-bit modes as uint16)."""
+    if im.mode in ("I;16", "I;16L", "I;16B", "I;16N"):
+        return np.asarray(im).astype(np.uint16)
+    if im.mode == "I" and im.format == "PNG":  # a 16-bit PNG opened as int32 holding 0..65535
+        return np.asarray(im).astype(np.uint16)
+    if im.mode in ("1", "L", "I", "F", "RGB", "RGBA"):
+        return np.asarray(im)
+    return np.asarray(im.convert("RGB"))
 
 
 def load_image(file: Path, index, size: int) -> torch.Tensor:
     """``(3, size, size)`` RGB in [0, 1] (bilinear resize)."""
-    if file.suffix == ".npy":
+    if file.suffix.lower() == ".npy":
         arr = np.load(file, mmap_mode="r")
         arr = _to_float_rgb(arr[index] if index is not None else arr)
         t = torch.as_tensor(arr).permute(2, 0, 1)[None]
@@ -67,7 +109,7 @@ def load_image(file: Path, index, size: int) -> torch.Tensor:
         except ImportError as e:  # pragma: no cover - Pillow comes with matplotlib
             raise RuntimeError("reading image files needs Pillow (pip install pillow)") from e
         with Image.open(file) as im:
-            t = torch.as_tensor(_to_float_rgb(np.asarray(im.convert("RGB")))).permute(2, 0, 1)[None]
+            t = torch.as_tensor(_to_float_rgb(_pil_to_array(im))).permute(2, 0, 1)[None]
     if t.shape[-2:] != (size, size):
         t = torch.nn.functional.interpolate(t, size=(size, size), mode="bilinear", align_corners=False)
     return t[0].clamp(0.0, 1.0)
@@ -117,7 +159,11 @@ def evaluate(
     if world_size > 1:
         out = out.with_name(f"{out.stem}.rank{rank}{out.suffix}")
     partial = out.with_name(out.stem + ".partial.npz")
-    items = list_items(Path(images))[rank::world_size]
+    all_items = list_items(Path(images))
+    if not all_items:
+        looked = ", ".join(sorted(IMAGE_SUFFIXES | {".npy"}))
+        raise ValueError(f"no images found in {images} (looked for {looked})")
+    items = all_items[rank::world_size]
     cfg = PRESETS[preset]
     fe = FrontEnd.human(**cfg).to(device)
     done_names, responses, failed, reasons = [], [], [], []
@@ -166,6 +212,10 @@ def evaluate(
             bar.update(len(batch))
     if bar is not None:
         bar.close()
+    if not done_names and world_size == 1:  # every file failed: an error, not an empty result
+        if partial.exists():
+            partial.unlink()
+        raise ValueError(f"no readable image in {images} ({len(failed)} file(s) failed, see the messages above)")
     rate = n_new / max(time.perf_counter() - t0, 1e-9)
     s = fe.sampler
     n = s.n_cones

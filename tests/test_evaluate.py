@@ -117,3 +117,117 @@ def test_two_gloo_processes_shard(folder, tmp_path):
             names += list(z["names"]) + list(z["failed"])
             assert int(z["world_size"]) == 2 and int(z["rank"]) == r
     assert sorted(names) == sorted([f"img{i}.png" for i in range(5)] + ["broken.png"])
+
+
+def _responses(z, name):
+    return z["responses"][list(z["names"]).index(name)]
+
+
+def test_pixel_scale_follows_dtype_not_values(tmp_path):
+    from PIL import Image
+
+    from retinatorch.evaluate import load_image
+
+    dark = np.zeros((64, 64, 3), np.uint8)
+    dark[::2] = 1  # a uint8 image whose values are only 0 and 1 is dark, not white
+    Image.fromarray(dark).save(tmp_path / "dark.png")
+    np.testing.assert_allclose(load_image(tmp_path / "dark.png", None, 64).numpy(), dark.transpose(2, 0, 1) / 255.0)
+    np.save(tmp_path / "u8.npy", dark)
+    np.testing.assert_allclose(load_image(tmp_path / "u8.npy", None, 64).numpy(), dark.transpose(2, 0, 1) / 255.0)
+    u16 = np.full((64, 64, 3), 30000, np.uint16)
+    np.save(tmp_path / "u16.npy", u16)
+    np.testing.assert_allclose(load_image(tmp_path / "u16.npy", None, 64).numpy(), 30000 / 65535)
+    b = np.zeros((64, 64, 3), bool)
+    b[:, :32] = True
+    np.save(tmp_path / "b.npy", b)
+    np.testing.assert_array_equal(load_image(tmp_path / "b.npy", None, 64).numpy(), b.transpose(2, 0, 1) * 1.0)
+    i16 = np.full((64, 64, 3), 100, np.int16)
+    np.save(tmp_path / "i16.npy", i16)
+    np.testing.assert_allclose(load_image(tmp_path / "i16.npy", None, 64).numpy(), 100 / 32767)
+    f = np.full((64, 64, 3), 0.5)
+    np.save(tmp_path / "f.npy", f)
+    np.testing.assert_allclose(load_image(tmp_path / "f.npy", None, 64).numpy(), 0.5)
+
+
+def test_float_outside_unit_range_is_reported_and_skipped(tmp_path):
+    d = tmp_path / "imgs"
+    d.mkdir()
+    good = np.full((64, 64, 3), 0.5)
+    bad = good.copy()
+    bad[3, 4, 1] = 1.0001  # must not be divided by 255
+    np.save(d / "good.npy", good)
+    np.save(d / "bad.npy", bad)
+    logs = []
+    s = evaluate(d, tmp_path / "r.npz", preset="human-1deg", progress=False, log=logs.append)
+    assert s["processed"] == 1 and s["failed"] == 1
+    with np.load(tmp_path / "r.npz") as z:
+        assert list(z["failed"]) == ["bad.npy"] and "[0, 1]" in str(z["failed_reasons"][0])
+    assert any("bad.npy" in m and "[0, 1]" in m for m in logs)
+
+
+def test_16bit_png_keeps_its_range(tmp_path):
+    from PIL import Image
+
+    d = tmp_path / "imgs"
+    d.mkdir()
+    Image.fromarray(np.full((64, 64), 30000, np.uint16)).save(d / "gray16.png")
+    assert Image.open(d / "gray16.png").mode in ("I;16", "I;16B", "I")
+    np.save(d / "ref.npy", np.full((64, 64, 3), 30000 / 65535))
+    Image.fromarray(np.full((64, 64, 3), 255, np.uint8)).save(d / "white.png")
+    evaluate(d, tmp_path / "r.npz", preset="human-1deg", progress=False, log=lambda m: None)
+    with np.load(tmp_path / "r.npz") as z:
+        np.testing.assert_allclose(_responses(z, "gray16.png"), _responses(z, "ref.npy"), rtol=1e-6)
+        assert not np.allclose(_responses(z, "gray16.png"), _responses(z, "white.png"), rtol=1e-2)
+
+
+def test_pillow_mode_i_from_png_is_16_bit():
+    from PIL import Image
+
+    from retinatorch.evaluate import _pil_to_array
+
+    im = Image.fromarray(np.full((8, 8), 30000, np.uint16)).convert("I")
+    im.format = "PNG"  # Pillow opens some 16-bit PNGs as mode "I" (int32 holding 0..65535)
+    a = _pil_to_array(im)
+    assert a.dtype == np.uint16 and (a == 30000).all()
+    for mode, dt in (("I;16", "<u2"), ("I;16B", ">u2")):
+        a = _pil_to_array(Image.frombytes(mode, (8, 8), np.full((8, 8), 30000, dt).tobytes()))
+        assert a.dtype == np.uint16 and (a == 30000).all(), mode
+
+
+def test_folder_npy_stacks_and_suffix_case(tmp_path):
+    from PIL import Image
+
+    d = tmp_path / "imgs"
+    d.mkdir()
+    rng = np.random.default_rng(2)
+    np.save(d / "stack.npy", rng.random((2, 64, 64, 3)))
+    np.save(d / "single.npy", rng.random((64, 64, 3)))
+    np.save(tmp_path / "upper.npy", rng.random((64, 64, 3)))
+    (tmp_path / "upper.npy").rename(d / "UPPER.NPY")
+    Image.fromarray((rng.random((64, 64, 3)) * 255).astype(np.uint8)).save(d / "PIC.PNG")
+    s = evaluate(d, tmp_path / "r.npz", preset="human-1deg", progress=False, log=lambda m: None)
+    assert s["processed"] == 5 and s["failed"] == 0
+    with np.load(tmp_path / "r.npz") as z:
+        assert sorted(z["names"]) == sorted(["stack.npy[0]", "stack.npy[1]", "single.npy", "UPPER.NPY", "PIC.PNG"])
+
+
+def test_empty_or_unreadable_folder_is_an_error(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("not an image")
+    with pytest.raises(ValueError, match=r"no images found in .*empty.*\.png"):
+        evaluate(empty, tmp_path / "e.npz", preset="human-1deg", progress=False, log=lambda m: None)
+    assert not (tmp_path / "e.npz").exists() and not (tmp_path / "e.partial.npz").exists()
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "a.png").write_bytes(b"not a png")
+    with pytest.raises(ValueError, match="no readable image"):
+        evaluate(broken, tmp_path / "b.npz", preset="human-1deg", progress=False, log=lambda m: None)
+    assert not (tmp_path / "b.npz").exists() and not (tmp_path / "b.partial.npz").exists()
+    r = subprocess.run(
+        [sys.executable, "-m", "retinatorch", "evaluate", "--images", str(empty), "--out", str(tmp_path / "c.npz")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 2 and "no images found" in r.stderr and not (tmp_path / "c.npz").exists()
