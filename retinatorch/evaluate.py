@@ -11,6 +11,11 @@
 - After every batch the results so far go to ``FILE.partial.npz``; a rerun with the same arguments
   resumes from it, and the final ``FILE.npz`` replaces it: ``responses (M, N)`` excitations,
   ``names (M,)``, ``failed``/``failed_reasons``, the mosaic (positions, types) and the preset.
+  Every file is written to a temporary file in the same folder and then renamed over the target, so a cut
+  write never leaves a half file. The partial file records a fingerprint of the inputs (resolved path, size
+  and mtime of each file, the preset and its config); it is reused only when that matches, otherwise (or when
+  it cannot be read: it is then moved aside as ``FILE.partial.npz.corrupt``) a warning is printed and the
+  run starts over. Ctrl-C saves the progress and exits with status 130; rerun the same command to resume.
 - Scaling out: the modules run unchanged on CUDA (``--device cuda``); under ``torch.distributed``
   (e.g. ``torchrun --nproc_per_node 2 -m retinatorch evaluate ...``) each rank takes every
   ``world_size``-th image and writes ``FILE.rankK.npz``.
@@ -20,7 +25,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -115,6 +122,99 @@ def load_image(file: Path, index, size: int) -> torch.Tensor:
     return t[0].clamp(0.0, 1.0)
 
 
+def _fingerprint(items, preset: str, cfg: dict, rank: int, world_size: int) -> str:
+    """JSON identifying the inputs: each file's resolved path, size and mtime, the item names, the settings."""
+    files = {}
+    for _, file, _ in items:
+        key = str(Path(file).resolve())
+        if key not in files:
+            try:
+                st = os.stat(key)
+                files[key] = [st.st_size, st.st_mtime_ns]
+            except OSError:
+                files[key] = None
+    names = [name for name, _, _ in items]
+    settings = {"preset": preset, "config": cfg, "rank": rank, "world_size": world_size}
+    return json.dumps({"settings": settings, "files": files, "names": names}, sort_keys=True)
+
+
+def _save_npz_atomic(path: Path, **arrays) -> None:
+    """``np.savez`` to a temporary file in ``path``'s folder, then ``os.replace`` it onto ``path``."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def _load_partial(partial: Path, fingerprint: str, log):
+    """(names, responses, failed, reasons) from a matching progress file, else empty lists (with a warning)."""
+    empty = [], [], [], []
+    if not partial.exists():
+        return empty
+    try:
+        with np.load(partial, allow_pickle=False) as z:
+            fp = str(z["fingerprint"]) if "fingerprint" in z.files else None
+            state = list(z["names"]), list(z["responses"]), list(z["failed"]), list(z["failed_reasons"])
+    except Exception as e:  # cut mid-write, or not an npz at all
+        aside = partial.with_name(partial.name + ".corrupt")
+        os.replace(partial, aside)
+        log(
+            f"warning: ignoring unreadable progress file {partial} ({type(e).__name__}: {e}): "
+            f"starting over (moved to {aside})"
+        )
+        return empty
+    if fp != fingerprint:
+        log(
+            f"warning: ignoring progress file {partial}: it was made for other inputs or settings "
+            "(paths, sizes, modification times or preset differ): starting over"
+        )
+        return empty
+    return state
+
+
+def _run_batch(fe, batch, device):
+    """One batch: (names done, their excitations (B, N), names failed, their reasons)."""
+    good = [(n, x) for n, x, err in batch if x is not None]
+    bad = [(n, err) for n, x, err in batch if x is None]
+    exc = np.zeros((0, fe.sampler.n_cones))
+    if good:
+        rgb = torch.stack([x for _, x in good]).to(device=device, dtype=torch.float32)
+        with torch.no_grad():
+            exc = fe(rgb).double().cpu().numpy()
+    return [n for n, _ in good], exc, [n for n, _ in bad], [err for _, err in bad]
+
+
+class EvaluationInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`evaluate`, after the progress was saved: ``done`` of ``total`` items, ``partial``."""
+
+    def __init__(self, done: int, total: int, partial: Path):
+        super().__init__(f"{done} of {total} images done, progress saved to {partial}")
+        self.done, self.total, self.partial = done, total, partial
+
+
+def _check_out_and_device(out: Path, device) -> None:
+    if not out.parent.is_dir():
+        raise ValueError(f"output folder {out.parent} does not exist (create it first), for --out {out}")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ValueError(f"invalid --device {device!r}: {e}") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {device}: CUDA is not available on this machine (use --device cpu)")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) here")
+
+
 class _Images(torch.utils.data.Dataset):
     def __init__(self, items, size):
         self.items, self.size = items, size
@@ -156,6 +256,7 @@ def evaluate(
         rank, world_size = torch.distributed.get_rank(), torch.distributed.get_world_size()
     rank, world_size = (rank or 0), (world_size or 1)
     out = Path(out)
+    _check_out_and_device(out, device)
     if world_size > 1:
         out = out.with_name(f"{out.stem}.rank{rank}{out.suffix}")
     partial = out.with_name(out.stem + ".partial.npz")
@@ -165,18 +266,26 @@ def evaluate(
         raise ValueError(f"no images found in {images} (looked for {looked})")
     items = all_items[rank::world_size]
     cfg = PRESETS[preset]
+    fingerprint = _fingerprint(items, preset, cfg, rank, world_size)
     fe = FrontEnd.human(**cfg).to(device)
-    done_names, responses, failed, reasons = [], [], [], []
-    if partial.exists():
-        with np.load(partial, allow_pickle=False) as z:
-            if str(z["preset"]) == preset:
-                done_names, responses = list(z["names"]), list(z["responses"])
-                failed, reasons = list(z["failed"]), list(z["failed_reasons"])
+    done_names, responses, failed, reasons = _load_partial(partial, fingerprint, log)
     skip = set(done_names) | set(failed)
     todo = [it for it in items if it[0] not in skip]
     loader = torch.utils.data.DataLoader(
         _Images(todo, cfg["image_size"]), batch_size=batch_size, num_workers=workers, collate_fn=_collate
     )
+
+    def save_progress():
+        _save_npz_atomic(
+            partial,
+            names=np.array(done_names, dtype=str),
+            responses=np.array(responses).reshape(len(done_names), fe.sampler.n_cones),
+            failed=np.array(failed, dtype=str),
+            failed_reasons=np.array(reasons, dtype=str),
+            preset=np.array(preset),
+            fingerprint=np.array(fingerprint),
+        )
+
     bar = None
     if progress:
         try:
@@ -186,30 +295,24 @@ def evaluate(
         except ImportError:
             bar = None
     t0, n_new = time.perf_counter(), 0
-    for batch in loader:
-        good = [(n, x) for n, x, err in batch if x is not None]
-        for n, x, err in batch:
-            if x is None:
-                failed.append(n)
-                reasons.append(err)
+    try:
+        for batch in loader:
+            names, exc, bad, why = _run_batch(fe, batch, device)
+            for n, err in zip(bad, why):
                 log(f"skipped {n}: {err}")
-        if good:
-            rgb = torch.stack([x for _, x in good]).to(device=device, dtype=torch.float32)
-            with torch.no_grad():
-                exc = fe(rgb).double().cpu().numpy()
-            done_names += [n for n, _ in good]
+            done_names += names
             responses += list(exc)
-            n_new += len(good)
-        np.savez(
-            partial,
-            names=np.array(done_names, dtype=str),
-            responses=np.array(responses),
-            failed=np.array(failed, dtype=str),
-            failed_reasons=np.array(reasons, dtype=str),
-            preset=np.array(preset),
-        )
+            failed += bad
+            reasons += why
+            n_new += len(names)
+            save_progress()
+            if bar is not None:
+                bar.update(len(batch))
+    except KeyboardInterrupt:
         if bar is not None:
-            bar.update(len(batch))
+            bar.close()
+        save_progress()
+        raise EvaluationInterrupted(len(done_names) + len(failed), len(items), partial) from None
     if bar is not None:
         bar.close()
     if not done_names and world_size == 1:  # every file failed: an error, not an empty result
@@ -219,7 +322,7 @@ def evaluate(
     rate = n_new / max(time.perf_counter() - t0, 1e-9)
     s = fe.sampler
     n = s.n_cones
-    np.savez(
+    _save_npz_atomic(
         out,
         names=np.array(done_names, dtype=str),
         responses=np.array(responses).reshape(len(done_names), n),
@@ -241,17 +344,37 @@ def evaluate(
     return summary
 
 
+def _preset_lines() -> str:
+    return "; ".join(
+        f"{name}: {c['image_size']}x{c['image_size']} px, {c['field_of_view_deg']:g} deg field of view"
+        for name, c in PRESETS.items()
+    )
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m retinatorch")
     sub = parser.add_subparsers(dest="command", required=True)
-    ev = sub.add_parser("evaluate", help="cone excitations for a folder of images or a .npy stack")
-    ev.add_argument("--images", required=True)
-    ev.add_argument("--out", required=True)
-    ev.add_argument("--preset", default="human-2deg", choices=sorted(PRESETS))
-    ev.add_argument("--batch-size", type=int, default=8)
-    ev.add_argument("--device", default="cpu")
-    ev.add_argument("--workers", type=int, default=0)
-    ev.add_argument("--no-progress", action="store_true")
+    ev = sub.add_parser(
+        "evaluate",
+        help="cone excitations for a folder of images or a .npy stack",
+        description="Cone excitations of a human front end for every image in a folder (or a .npy stack), "
+        "written to one .npz file. Progress is saved after every batch to OUT's .partial.npz; rerunning the "
+        "same command resumes. Presets: " + _preset_lines() + ".",
+    )
+    ev.add_argument("--images", required=True, help="folder of images (PNG, JPEG, ..., .npy) or one .npy stack")
+    ev.add_argument("--out", required=True, help="output .npz file; its folder must exist")
+    ev.add_argument(
+        "--preset",
+        default="human-2deg",
+        choices=sorted(PRESETS),
+        help="front-end size; images are resized to it (" + _preset_lines() + ") (default: %(default)s)",
+    )
+    ev.add_argument("--batch-size", type=int, default=8, help="images per batch (default: %(default)s)")
+    ev.add_argument("--device", default="cpu", help="torch device, e.g. cpu, cuda, cuda:1 (default: %(default)s)")
+    ev.add_argument(
+        "--workers", type=int, default=0, help="DataLoader worker processes reading images (default: %(default)s)"
+    )
+    ev.add_argument("--no-progress", action="store_true", help="no progress bar on stderr (default: show one)")
     args = parser.parse_args(argv)
     try:
         evaluate(
@@ -266,4 +389,10 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except EvaluationInterrupted as e:
+        print(f"interrupted: {e}; run the same command to resume", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:
+        print("interrupted (nothing saved beyond the last batch); run the same command to resume", file=sys.stderr)
+        return 130
     return 0

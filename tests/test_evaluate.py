@@ -34,26 +34,137 @@ def test_folder_with_corrupt_image(folder, tmp_path):
     assert not (tmp_path / "res.partial.npz").exists()
 
 
-def test_resume_after_interruption(folder, tmp_path):
-    out = tmp_path / "res.npz"
+def _interrupt_after_first_batch(monkeypatch):
+    import retinatorch.evaluate as ev
+
+    real, calls = ev._run_batch, []
+
+    def step(*args, **kwargs):
+        calls.append(1)
+        if len(calls) > 1:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ev, "_run_batch", step)
+
+
+def _clean(folder, out):
     evaluate(folder, out, preset="human-1deg", batch_size=2, progress=False, log=lambda m: None)
     with np.load(out) as z:
-        full = {k: z[k] for k in ("names", "responses")}
-    # an interrupted run leaves the first two results in the partial file: the rerun does only the rest
-    np.savez(
-        tmp_path / "again.partial.npz",
-        names=full["names"][:2],
-        responses=full["responses"][:2],
-        failed=np.array([], dtype=str),
-        failed_reasons=np.array([], dtype=str),
-        preset=np.array("human-1deg"),
-    )
+        return {k: z[k] for k in ("names", "responses", "failed")}
+
+
+def test_resume_after_interruption(folder, tmp_path, monkeypatch):
+    full = _clean(folder, tmp_path / "res.npz")
+    _interrupt_after_first_batch(monkeypatch)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(folder, tmp_path / "again.npz", preset="human-1deg", batch_size=2, progress=False, log=print)
+    monkeypatch.undo()
+    assert (tmp_path / "again.partial.npz").exists() and not (tmp_path / "again.npz").exists()
+    # the first batch (broken.png, img0.png) is in the partial file: the rerun does only the rest
     summary = evaluate(
         folder, tmp_path / "again.npz", preset="human-1deg", batch_size=2, progress=False, log=lambda m: None
     )
-    assert summary["new"] == 3 and summary["processed"] == 5
+    assert summary["new"] == 4 and summary["processed"] == 5
     with np.load(tmp_path / "again.npz") as z:
         np.testing.assert_allclose(z["responses"], full["responses"], rtol=1e-6)
+        assert list(z["names"]) == list(full["names"])
+    assert not (tmp_path / "again.partial.npz").exists()
+
+
+def test_truncated_partial_file_is_ignored(folder, tmp_path, monkeypatch):
+    full = _clean(folder, tmp_path / "ref.npz")
+    out = tmp_path / "res.npz"
+    _interrupt_after_first_batch(monkeypatch)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(folder, out, preset="human-1deg", batch_size=2, progress=False, log=lambda m: None)
+    monkeypatch.undo()
+    partial = tmp_path / "res.partial.npz"
+    data = partial.read_bytes()
+    partial.write_bytes(data[: len(data) // 2])  # cut mid-write
+    logs = []
+    s = evaluate(folder, out, preset="human-1deg", batch_size=2, progress=False, log=logs.append)
+    assert s["new"] == 5 and s["processed"] == 5
+    assert any("ignoring unreadable progress file" in m and "starting over" in m for m in logs), logs
+    assert (tmp_path / "res.partial.npz.corrupt").read_bytes() == data[: len(data) // 2]  # moved aside, not deleted
+    with np.load(out) as z:
+        np.testing.assert_allclose(z["responses"], full["responses"], rtol=1e-6)
+
+
+def test_partial_file_from_other_folder_is_not_reused(folder, tmp_path, monkeypatch):
+    from PIL import Image
+
+    other = tmp_path / "other"
+    other.mkdir()
+    rng = np.random.default_rng(7)
+    for p in folder.iterdir():  # same names, other content
+        if p.name != "broken.png":
+            Image.fromarray((rng.random((40, 50, 3)) * 255).astype(np.uint8)).save(other / p.name)
+    (other / "broken.png").write_bytes(b"not a png at all")
+    ref = _clean(other, tmp_path / "ref.npz")
+    out = tmp_path / "res.npz"
+    _interrupt_after_first_batch(monkeypatch)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(folder, out, preset="human-1deg", batch_size=2, progress=False, log=lambda m: None)
+    monkeypatch.undo()
+    logs = []
+    s = evaluate(other, out, preset="human-1deg", batch_size=2, progress=False, log=logs.append)
+    assert s["new"] == 5
+    assert any("ignoring progress file" in m and "starting over" in m for m in logs), logs
+    with np.load(out) as z:
+        np.testing.assert_array_equal(z["names"], ref["names"])
+        np.testing.assert_allclose(z["responses"], ref["responses"], rtol=1e-6)
+
+
+def test_cli_interrupt_saves_progress_and_resumes(folder, tmp_path, monkeypatch, capsys):
+    from retinatorch.evaluate import main
+
+    full = _clean(folder, tmp_path / "ref.npz")
+    out = tmp_path / "res.npz"
+    argv = ["evaluate", "--images", str(folder), "--out", str(out), "--preset", "human-1deg", "--batch-size", "2"]
+    argv.append("--no-progress")
+    _interrupt_after_first_batch(monkeypatch)
+    assert main(argv) == 130
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert f"interrupted: 2 of 6 images done, progress saved to {tmp_path / 'res.partial.npz'}" in err
+    assert "run the same command to resume" in err
+    monkeypatch.undo()
+    assert main(argv) == 0
+    with np.load(out) as z:
+        np.testing.assert_allclose(z["responses"], full["responses"], rtol=1e-6)
+        assert list(z["failed"]) == ["broken.png"]
+
+
+def test_cli_checks_out_folder_and_device_up_front(folder, tmp_path, capsys):
+    from retinatorch.evaluate import main
+
+    out = tmp_path / "missing" / "res.npz"
+    assert main(["evaluate", "--images", str(folder), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and "does not exist" in err and str(tmp_path / "missing") in err
+    if not torch.cuda.is_available():
+        argv = ["evaluate", "--images", str(folder), "--out", str(tmp_path / "r.npz"), "--device", "cuda"]
+        assert main(argv + ["--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert "error:" in err and "CUDA is not available" in err
+    assert not (tmp_path / "r.npz").exists()
+
+
+def test_cli_help_lists_presets_with_sizes(capsys):
+    from retinatorch.evaluate import PRESETS, main
+
+    with pytest.raises(SystemExit) as e:
+        main(["evaluate", "--help"])
+    assert e.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    for name, cfg in PRESETS.items():
+        size = cfg["image_size"]
+        assert f"{name}: {size}x{size} px, {cfg['field_of_view_deg']:g} deg" in text
+    for opt in ("--images", "--out", "--preset", "--batch-size", "--device", "--workers", "--no-progress"):
+        assert opt in text
+    assert "(default: 8)" in text and "(default: cpu)" in text and "(default: 0)" in text
+    assert "(default: human-2deg)" in text
 
 
 def test_npy_stack_and_bad_arguments(tmp_path):
@@ -231,3 +342,24 @@ def test_empty_or_unreadable_folder_is_an_error(tmp_path):
         timeout=300,
     )
     assert r.returncode == 2 and "no images found" in r.stderr and not (tmp_path / "c.npz").exists()
+
+
+def test_cut_write_leaves_previous_file_intact(tmp_path, monkeypatch):
+    from retinatorch.evaluate import _save_npz_atomic
+
+    target = tmp_path / "r.npz"
+    _save_npz_atomic(target, a=np.arange(3))
+    real = np.savez
+
+    def cut(f, **arrays):
+        real(f, **arrays)
+        f.truncate(10)  # half written when the process dies
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(np, "savez", cut)
+    with pytest.raises(KeyboardInterrupt):
+        _save_npz_atomic(target, a=np.arange(5))
+    monkeypatch.undo()
+    with np.load(target) as z:
+        np.testing.assert_array_equal(z["a"], np.arange(3))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.npz"]

@@ -28,7 +28,9 @@ References:
 
 from __future__ import annotations
 
+import json
 import math
+import numbers
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -74,6 +76,16 @@ def _hex_lattice(x0, x1, y0, y1, s, offset):
     Y = np.broadcast_to(ys[:, None], X.shape)
     threshold = np.mod(rows / _R2 + cols / _R2**2 + offset, 1.0)
     return np.stack([X.ravel(), Y.ravel()], 1), threshold.ravel()
+
+
+def _check_count(value, name: str, alternative: str = "") -> int:
+    """An integer >= 0 (Python or NumPy; not a bool): TypeError or ValueError naming ``name`` otherwise."""
+    expected = f"an integer >= 0{' ' + alternative if alternative else ''}"
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be {expected}, got {value!r} ({type(value).__name__})")
+    if value < 0:
+        raise ValueError(f"{name} must be {expected}, got {value!r}")
+    return int(value)
 
 
 def _relax(pos, spacing_fn, bounds, iterations, step=0.5):
@@ -167,26 +179,37 @@ class ConeMosaic:
         """Generate a mosaic (module docstring). Deterministic for a ``seed``.
 
         Args:
-            size_deg: width and height (or one number), degrees.
+            size_deg: width and height (or one number), degrees; finite and > 0.
             center_deg: visual-field centre (x, y), degrees.
             eye: ``"right"`` or ``"left"``.
-            lms_density: relative L, M, S proportions (normalised).
+            lms_density: relative L, M, S proportions: three finite numbers >= 0 with a sum > 0 (normalised).
             tritanopic_radius_deg: no S cones within this distance of the fovea.
-            seed: random seed.
-            relaxation_iterations: relaxation steps (0 keeps the thinned lattice).
-            aperture_to_spacing: aperture diameter / spacing.
+            seed: random seed, an integer >= 0.
+            relaxation_iterations: relaxation steps, an integer >= 0 (0 keeps the thinned lattice) or None
+                (20, fewer down to 8 above 100k cones).
+            aperture_to_spacing: aperture diameter / spacing, finite and > 0.
             max_cones: refuse larger mosaics (memory guard).
         """
         _checks.check_choice(eye, "eye", ("right", "left"))
-        w, h = (float(size_deg), float(size_deg)) if np.ndim(size_deg) == 0 else (float(v) for v in size_deg)
-        if not (w > 0 and h > 0):
-            raise ValueError(f"size_deg must be positive, got {size_deg}")
+        if np.ndim(size_deg) == 0:
+            size_deg = (size_deg, size_deg)
+        if np.ndim(size_deg) != 1 or len(size_deg) != 2:
+            raise ValueError(f"size_deg must be one number or (width, height), got {size_deg!r}")
+        w, h = (float(v) for v in size_deg)
+        if not all(math.isfinite(v) and v > 0 for v in (w, h)):
+            raise ValueError(f"size_deg must be finite and > 0 (degrees), got {size_deg!r}")
         cx, cy = (float(v) for v in center_deg)
         lms = np.asarray(lms_density, dtype=np.float64)
-        if lms.shape != (3,) or np.any(lms < 0) or lms.sum() <= 0:
-            raise ValueError(f"lms_density must be three non-negative proportions, got {lms_density}")
+        if lms.shape != (3,) or not np.all(np.isfinite(lms)) or np.any(lms < 0) or lms.sum() <= 0:
+            raise ValueError(
+                f"lms_density must be three finite non-negative proportions with a sum > 0, got {lms_density!r}"
+            )
         lms = lms / lms.sum()
-        rng = np.random.default_rng(int(seed))
+        seed = _check_count(seed, "seed")
+        if relaxation_iterations is not None:
+            relaxation_iterations = _check_count(relaxation_iterations, "relaxation_iterations", "or None")
+        aperture_to_spacing = _checks.check_positive_scalar(aperture_to_spacing, "aperture_to_spacing")
+        rng = np.random.default_rng(seed)
         x0, x1, y0, y1 = cx - w / 2, cx + w / 2, cy - h / 2, cy + h / 2
 
         def density(p):
@@ -231,7 +254,7 @@ class ConeMosaic:
             size_deg=(w, h),
             center_deg=(cx, cy),
             eye=eye,
-            seed=int(seed),
+            seed=seed,
             lms_density=tuple(lms.tolist()),
             tritanopic_radius_deg=float(tritanopic_radius_deg),
         )
@@ -272,31 +295,47 @@ class ConeMosaic:
         return types
 
     # ------------------------------------------------------------------ I/O
-    def save(self, path) -> None:
-        """Write the mosaic to a ``.npz`` file (tensors and metadata)."""
-        meta = {
-            f.name: getattr(self, f.name) for f in fields(self) if not isinstance(getattr(self, f.name), torch.Tensor)
-        }
+    def save(self, path) -> Path:
+        """Write the mosaic to a ``.npz`` file (tensors, metadata and ``extra``); returns the path written.
+
+        NumPy appends ``.npz`` to a path without it (``"m"`` writes ``m.npz``); :meth:`load` accepts either.
+        ``extra`` is stored as JSON (no pickles in the file): it must hold JSON-serialisable values, and tuples
+        in it come back as lists.
+        """
+        try:
+            extra_json = json.dumps(self.extra, allow_nan=True)
+        except (TypeError, ValueError) as e:
+            raise TypeError(
+                f"extra must hold JSON-serialisable values (numbers, strings, lists, dicts), got {e}"
+            ) from e
+        path = Path(path)
+        if not str(path).endswith(".npz"):
+            path = Path(str(path) + ".npz")
         tensors = {
             f.name: getattr(self, f.name).numpy()
             for f in fields(self)
             if isinstance(getattr(self, f.name), torch.Tensor)
         }
         np.savez_compressed(
-            Path(path),
+            path,
             **tensors,
-            size_deg=np.asarray(meta["size_deg"]),
-            center_deg=np.asarray(meta["center_deg"]),
-            eye=np.asarray(meta["eye"]),
-            seed=np.asarray(meta["seed"]),
-            lms_density=np.asarray(meta["lms_density"]),
-            tritanopic_radius_deg=np.asarray(meta["tritanopic_radius_deg"]),
+            size_deg=np.asarray(self.size_deg),
+            center_deg=np.asarray(self.center_deg),
+            eye=np.asarray(self.eye),
+            seed=np.asarray(self.seed),
+            lms_density=np.asarray(self.lms_density),
+            tritanopic_radius_deg=np.asarray(self.tritanopic_radius_deg),
+            extra_json=np.asarray(extra_json),
         )
+        return path
 
     @classmethod
     def load(cls, path) -> ConeMosaic:
-        """Read a mosaic written by :meth:`save`."""
-        with np.load(Path(path), allow_pickle=False) as z:
+        """Read a mosaic written by :meth:`save`, from its path with or without the ``.npz`` suffix."""
+        path = Path(path)
+        if not path.exists() and not str(path).endswith(".npz") and Path(str(path) + ".npz").exists():
+            path = Path(str(path) + ".npz")
+        with np.load(path, allow_pickle=False) as z:
             return cls(
                 positions_deg=torch.as_tensor(z["positions_deg"]),
                 cone_types=torch.as_tensor(z["cone_types"]),
@@ -309,6 +348,8 @@ class ConeMosaic:
                 seed=int(z["seed"]),
                 lms_density=tuple(z["lms_density"].tolist()),
                 tritanopic_radius_deg=float(z["tritanopic_radius_deg"]),
+                # files written before extra was saved have no extra_json
+                extra=json.loads(str(z["extra_json"])) if "extra_json" in z.files else {},
             )
 
     # ------------------------------------------------------------------ views

@@ -35,6 +35,7 @@ References:
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -220,6 +221,23 @@ def sample_thibos_zernike(
     return mean.to(device) + z @ factor.T.to(device)
 
 
+def _stiles_crawford_rho(value) -> float | None:
+    """The Stiles-Crawford rho (1/mm²) for a constructor's ``stiles_crawford``: True (the default rho), False /
+    None / 0 (off) or a finite rho >= 0; TypeError or ValueError naming the argument otherwise."""
+    expected = "stiles_crawford must be True, False or a finite rho >= 0 (1/mm²)"
+    if value is None or value is False or value is True:
+        return STILES_CRAWFORD_RHO_PER_MM2 if value is True else None
+    try:
+        if isinstance(value, (str, bytes)):
+            raise TypeError
+        rho = float(value)  # a number, or a 0-dim tensor or array
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise TypeError(f"{expected}, got {value!r} ({type(value).__name__})") from e
+    if not (math.isfinite(rho) and rho >= 0):
+        raise ValueError(f"{expected}, got {value!r}")
+    return rho or None
+
+
 class WavefrontOptics(DerivedStateMixin, nn.Module):
     """Zernike wavefront optics: radiance ``(B, L, H, W)`` -> retinal irradiance ``(B, L, H, W)``.
 
@@ -318,7 +336,14 @@ class WavefrontOptics(DerivedStateMixin, nn.Module):
         ) = v.values()
         self.params = params
         wl = _checks.as_tensor(wavelengths_nm, "wavelengths_nm", dtype=torch.float64).flatten()
-        _checks.check_finite(wl, "wavelengths_nm")
+        # construction-time checks: they run even with the input checks off (the grid fixes every PSF)
+        wl_cpu = wl.detach().to(device="cpu", dtype=torch.float64)
+        if wl_cpu.numel() == 0:
+            raise ValueError("wavelengths_nm must hold at least one wavelength, got an empty grid")
+        if not bool((torch.isfinite(wl_cpu) & (wl_cpu > 0)).all()):
+            raise ValueError(f"wavelengths_nm must be finite and > 0 (nm), got {wl_cpu.tolist()}")
+        if wl_cpu.numel() > 1 and not bool((wl_cpu[1:] > wl_cpu[:-1]).all()):
+            raise ValueError(f"wavelengths_nm must be strictly increasing (no duplicates), got {wl_cpu.tolist()}")
         self.pixel_size_deg = _checks.check_positive_scalar(pixel_size_deg, "pixel_size_deg")
         self.measured_pupil_diameter_mm = _checks.check_positive_scalar(
             measured_pupil_diameter_mm, "measured_pupil_diameter_mm"
@@ -335,15 +360,17 @@ class WavefrontOptics(DerivedStateMixin, nn.Module):
         self.psf_sampling = _checks.check_choice(psf_sampling, "psf_sampling", ("area", "point"))
         self.padding = _checks.check_choice(padding, "padding", ("mean", "zero"))
         self.allow_negative_radiance = bool(allow_negative_radiance)
-        self.stiles_crawford_rho = (
-            STILES_CRAWFORD_RHO_PER_MM2
-            if stiles_crawford is True
-            else (float(stiles_crawford) if stiles_crawford else None)
-        )
+        self.stiles_crawford_rho = _stiles_crawford_rho(stiles_crawford)
         self.psf_radius_factor = float(psf_radius_factor)
         self.max_fine_samples = int(max_fine_samples)
-        if psf_size_px is not None and (int(psf_size_px) < 1 or int(psf_size_px) % 2 == 0):
-            raise ValueError(f"psf_size_px must be a positive odd integer, got {psf_size_px}")
+        if psf_size_px is not None:
+            if isinstance(psf_size_px, bool) or not isinstance(psf_size_px, numbers.Integral):
+                raise TypeError(
+                    f"psf_size_px must be an odd integer >= 3 or None, got {psf_size_px!r} "
+                    f"({type(psf_size_px).__name__})"
+                )
+            if psf_size_px < 3 or psf_size_px % 2 == 0:
+                raise ValueError(f"psf_size_px must be an odd integer >= 3 or None, got {psf_size_px!r}")
         #: the PSF support K the user fixed (None: planned from the blur, module docstring)
         self.fixed_psf_size_px = None if psf_size_px is None else int(psf_size_px)
         learnable = tuple(learnable)

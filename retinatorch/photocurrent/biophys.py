@@ -31,7 +31,8 @@ References:
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+import math
+from dataclasses import asdict, dataclass, fields, replace
 
 import torch
 from torch import nn
@@ -68,6 +69,22 @@ class PhotocurrentParams:
     n: float = 4.0
     k_gc: float = 0.5
     gain: float = 10.0
+
+    def __post_init__(self):
+        # every rate constant, concentration, gain and Hill exponent is finite and > 0: a negative or zero one
+        # makes the model meaningless (sigma=-1 gave +7.5e8 pA) or divides by zero (issue #14)
+        for f in fields(self):
+            value = getattr(self, f.name)
+            try:
+                if isinstance(value, (bool, str, bytes)):
+                    raise TypeError
+                v = float(value)
+            except (TypeError, ValueError, RuntimeError) as e:
+                raise TypeError(
+                    f"PhotocurrentParams.{f.name} must be a real number, got {value!r} ({type(value).__name__})"
+                ) from e
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"PhotocurrentParams.{f.name} must be finite and > 0, got {value!r}")
 
     def replace(self, **kwargs) -> PhotocurrentParams:
         return replace(self, **kwargs)

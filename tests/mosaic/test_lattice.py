@@ -151,7 +151,7 @@ class TestViews:
 
 class TestBad:
     def test_bad_arguments(self):
-        with pytest.raises(ValueError, match="size_deg must be positive"):
+        with pytest.raises(ValueError, match="size_deg must be finite and > 0"):
             rt.ConeMosaic.generate(size_deg=0.0)
         with pytest.raises(ValueError, match="lms_density"):
             rt.ConeMosaic.generate(size_deg=0.5, lms_density=(1, -1, 0))
@@ -171,3 +171,66 @@ def test_non_finite_mosaic_is_rejected(field):
     bad[0] = float("nan")
     with pytest.raises(ValueError, match=f"{field} must be finite"):
         dataclasses.replace(m, **{field: bad})
+
+
+class TestGenerateArguments:
+    # issue #14: each bad argument of generate() gets a clear error naming it
+    @pytest.mark.parametrize(
+        "kwargs, error, match",
+        [
+            ({"relaxation_iterations": -1}, ValueError, "relaxation_iterations must be an integer >= 0 or None"),
+            ({"relaxation_iterations": 2.5}, TypeError, "relaxation_iterations must be an integer"),
+            ({"relaxation_iterations": True}, TypeError, "relaxation_iterations must be an integer"),
+            ({"seed": 2.5}, TypeError, "seed must be an integer >= 0"),
+            ({"seed": True}, TypeError, "seed must be an integer >= 0"),
+            ({"seed": -1}, ValueError, "seed must be an integer >= 0, got -1"),
+            ({"aperture_to_spacing": 0.0}, ValueError, "aperture_to_spacing must be a positive finite number"),
+            ({"aperture_to_spacing": -0.79}, ValueError, "aperture_to_spacing must be a positive finite number"),
+            ({"aperture_to_spacing": float("nan")}, ValueError, "aperture_to_spacing must be a positive finite"),
+            ({"size_deg": float("inf")}, ValueError, "size_deg must be finite and > 0"),
+            ({"size_deg": float("nan")}, ValueError, "size_deg must be finite and > 0"),
+            ({"size_deg": (0.2, -1.0)}, ValueError, "size_deg must be finite and > 0"),
+            ({"size_deg": (0.2, 0.2, 0.2)}, ValueError, "size_deg must be one number or"),
+            ({"lms_density": (0.6, float("nan"), 0.1)}, ValueError, "lms_density must be three finite"),
+            ({"lms_density": (0.6, float("inf"), 0.1)}, ValueError, "lms_density must be three finite"),
+            ({"lms_density": (0.0, 0.0, 0.0)}, ValueError, "lms_density must be three finite"),
+            ({"lms_density": (0.6, 0.4)}, ValueError, "lms_density must be three finite"),
+        ],
+    )
+    def test_bad(self, kwargs, error, match):
+        args = {"size_deg": 0.2, "center_deg": (5.0, 0.0), **kwargs}
+        with pytest.raises(error, match=match.replace("(", r"\(").replace(")", r"\)")):
+            rt.ConeMosaic.generate(**args)
+
+    def test_good_edge_values(self):
+        m = rt.ConeMosaic.generate(size_deg=0.2, center_deg=(5.0, 0.0), seed=np.int64(7), relaxation_iterations=0)
+        assert m.seed == 7 and isinstance(m.seed, int)
+        assert rt.ConeMosaic.generate(size_deg=0.2, center_deg=(5.0, 0.0), relaxation_iterations=np.int32(3)).n_cones
+
+
+class TestSaveLoadPaths:
+    def test_path_without_suffix(self, tmp_path):
+        # issue #14: save("m") writes m.npz (numpy appends the suffix); load("m") reads it back
+        m = rt.ConeMosaic.generate(size_deg=0.2, center_deg=(5.0, 0.0), seed=2)
+        written = m.save(tmp_path / "m")
+        assert written == tmp_path / "m.npz" and written.exists()
+        for path in (tmp_path / "m", str(tmp_path / "m"), tmp_path / "m.npz"):
+            back = rt.ConeMosaic.load(path)
+            assert torch.equal(back.positions_deg, m.positions_deg) and back.seed == 2
+
+    def test_extra_round_trips(self, tmp_path):
+        import dataclasses
+
+        m = rt.ConeMosaic.generate(size_deg=0.2, center_deg=(5.0, 0.0))
+        m = dataclasses.replace(m, extra={"note": "subject 3", "gain": 1.5, "ids": [1, 2, 3]})
+        back = rt.ConeMosaic.load(m.save(tmp_path / "e.npz"))
+        assert back.extra == {"note": "subject 3", "gain": 1.5, "ids": [1, 2, 3]}
+        assert rt.ConeMosaic.load(rt.ConeMosaic.generate(size_deg=0.1).save(tmp_path / "f")).extra == {}
+
+    def test_extra_not_json_is_refused(self, tmp_path):
+        import dataclasses
+
+        m = dataclasses.replace(rt.ConeMosaic.generate(size_deg=0.1), extra={"t": torch.zeros(2)})
+        with pytest.raises(TypeError, match="extra must hold JSON-serialisable values"):
+            m.save(tmp_path / "x")
+        assert not (tmp_path / "x.npz").exists()

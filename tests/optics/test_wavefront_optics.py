@@ -522,3 +522,42 @@ def test_to_empties_the_cache_and_data_edits_need_clear_derived_state():
     torch.testing.assert_close(o.psf(), ref, rtol=0, atol=1e-7)
     with pytest.raises(TypeError, match="module must be a torch.nn.Module"):
         rt.clear_derived_state("optics")
+
+
+class TestConstructorArguments:
+    # issue #14: constructor arguments that passed silently or failed later with an unclear message
+    @pytest.mark.parametrize(
+        "kwargs, error, match",
+        [
+            ({"stiles_crawford": -0.05}, ValueError, "stiles_crawford must be True, False or a finite rho >= 0"),
+            ({"stiles_crawford": float("nan")}, ValueError, "stiles_crawford must be True, False or a finite rho"),
+            ({"stiles_crawford": float("inf")}, ValueError, "stiles_crawford must be True, False or a finite rho"),
+            ({"stiles_crawford": "yes"}, TypeError, "stiles_crawford must be True, False or a finite rho"),
+            ({"psf_size_px": 1}, ValueError, "psf_size_px must be an odd integer >= 3 or None, got 1"),
+            ({"psf_size_px": -3}, ValueError, "psf_size_px must be an odd integer >= 3"),
+            ({"psf_size_px": 10}, ValueError, "psf_size_px must be an odd integer >= 3"),
+            ({"psf_size_px": 41.5}, TypeError, "psf_size_px must be an odd integer >= 3"),
+            ({"psf_size_px": True}, TypeError, "psf_size_px must be an odd integer >= 3"),
+            ({"wavelengths_nm": [550.0, 500.0]}, ValueError, "wavelengths_nm must be strictly increasing"),
+            ({"wavelengths_nm": [500.0, 500.0, 550.0]}, ValueError, "wavelengths_nm must be strictly increasing"),
+            ({"wavelengths_nm": [-500.0, 550.0]}, ValueError, "wavelengths_nm must be finite and > 0"),
+            ({"wavelengths_nm": [0.0, 550.0]}, ValueError, "wavelengths_nm must be finite and > 0"),
+            ({"wavelengths_nm": []}, ValueError, "wavelengths_nm must hold at least one wavelength"),
+        ],
+    )
+    def test_bad(self, kwargs, error, match):
+        args = {"wavelengths_nm": WL, "pixel_size_deg": PIX, "lens_density": 0.0, **kwargs}
+        with pytest.raises(error, match=match):
+            rt.WavefrontOptics(**args)
+
+    def test_non_finite_wavelengths_rejected_with_input_checks_off(self):
+        with rt.input_checks(False), pytest.raises(ValueError, match="wavelengths_nm must be finite and > 0"):
+            rt.WavefrontOptics(wavelengths_nm=[500.0, float("nan")], pixel_size_deg=PIX, lens_density=0.0)
+
+    def test_good_values(self):
+        for sc, rho in ((False, None), (0.0, None), (0, None), (0.05, 0.05), (np.float64(0.05), 0.05)):
+            o = rt.WavefrontOptics(wavelengths_nm=[550.0], pixel_size_deg=2 / 60, psf_size_px=3, stiles_crawford=sc)
+            assert o.stiles_crawford_rho == rho and o.fixed_psf_size_px == 3
+        on = rt.WavefrontOptics(wavelengths_nm=[550.0], pixel_size_deg=2 / 60, psf_size_px=5, stiles_crawford=True)
+        assert on.stiles_crawford_rho == rt.optics.wavefront_optics.STILES_CRAWFORD_RHO_PER_MM2
+        assert rt.WavefrontOptics(wavelengths_nm=[550.0], pixel_size_deg=2 / 60, psf_size_px=np.int64(5)).psf_size_px

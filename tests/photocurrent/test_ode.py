@@ -345,3 +345,31 @@ def test_exponential_method_does_not_advise_itself():
     with rt.input_checks(False), pytest.raises(ValueError, match="check the rates") as err:
         ode(rate, dt_s=1e-3)
     assert "use method='exponential'" not in str(err.value)
+
+
+class TestParamsValidation:
+    # issue #14: PhotocurrentParams(sigma=-1) was accepted and gave +7.5e8 pA; every field must be finite and > 0
+    FIELDS = ("sigma", "phi", "eta", "g_dark", "k", "h", "c_dark", "beta", "beta_slow", "n", "k_gc", "gain")
+
+    @pytest.mark.parametrize("name", FIELDS)
+    @pytest.mark.parametrize("value", [-1.0, 0.0, float("nan"), float("inf")])
+    def test_bad_value(self, name, value):
+        with pytest.raises(ValueError, match=f"PhotocurrentParams.{name} must be finite and > 0"):
+            rt.photocurrent.PhotocurrentParams(**{name: value})
+        with pytest.raises(ValueError, match=f"PhotocurrentParams.{name} must be finite and > 0"):
+            FOVEAL.replace(**{name: value})
+
+    @pytest.mark.parametrize("value", ["22", None, True, torch.tensor([1.0, 2.0])])
+    def test_bad_type(self, value):
+        with pytest.raises(TypeError, match="PhotocurrentParams.sigma must be a real number"):
+            rt.photocurrent.PhotocurrentParams(sigma=value)
+
+    def test_presets_and_replace_still_work(self):
+        from retinatorch.photocurrent import PERIPHERAL
+
+        assert FOVEAL.sigma == 10.0 and PERIPHERAL.sigma == 22.0
+        p = FOVEAL.replace(sigma=12, gain=np.float64(11.0))
+        assert p.sigma == 12 and p.gain == 11.0 and p.eta == FOVEAL.eta
+        rhs = BiophysicalRHS(p, learnable=("sigma", "gain"))
+        assert isinstance(rhs.sigma, torch.nn.Parameter) and float(rhs.sigma.detach()) == 12.0
+        assert rt.PhotocurrentODE(params=p, backend="eager").params == p
