@@ -425,8 +425,7 @@ class WavefrontOptics(DerivedStateMixin, nn.Module):
 
     def __getstate__(self):
         # copies rebuild the pupil grid from the buffers on first use (it can be large)
-        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__.copy()
-        return {**state, "_pupil_grid": None}
+        return {**self.__dict__, "_pupil_grid": None}
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # retinatorch 0.1 stored the lens table, which now derives from wavelengths_nm
