@@ -80,7 +80,7 @@ from .photocurrent import PhotocurrentLinear, PhotocurrentODE, PhotocurrentParam
 # Front end and augmentations
 from . import frontend
 from .frontend import FrontEnd
-from .shift_invariance import shift_invariance_z, shift_invariant_field_deg
+from .shift_invariance import ZoneSpacingChoice, auto_zone_spacing, shift_invariance_z, shift_invariant_field_deg
 from . import augmentation
 
 __all__ = [
@@ -166,6 +166,8 @@ __all__ = [
     "frontend",
     "FrontEnd",
     "shift_invariance_z",
+    "auto_zone_spacing",
+    "ZoneSpacingChoice",
     "shift_invariant_field_deg",
     "augmentation",
 ]

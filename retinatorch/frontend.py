@@ -45,7 +45,8 @@ from .augmentation import (
 )
 from .memory import check_memory
 from .mosaic import ConeMosaic, ConeMosaicDefaults, ConeMosaicSampling, ConePigmentDefaults, RodMosaic, RodSampling
-from .mosaic.sampling import StaticSamplingTables
+from .mosaic.csr_ops import csr_matmul
+from .mosaic.sampling import StaticSamplingTables, window_sampling_tables
 from .observer import Observer
 from .optics import FieldOptics, WavefrontOptics, WavefrontOpticsDefaults
 from .optics.shift import shift_phase
@@ -57,6 +58,7 @@ __all__ = [
     "FrontEnd",
     "FrontEndDefaults",
     "ReceptorResponses",
+    "ZoneWindow",
     "TOLERANCE_TABLE",
     "LINEAR_PHOTOCURRENT_ERROR_COEFFICIENT",
 ]
@@ -70,6 +72,13 @@ class FrontEndDefaults:
     display: str = "natural"
     wavelength_range_nm: tuple = (400.0, 700.0)
     wavelength_step_nm: float = 10.0
+    #: ``zone_spacing_deg="auto"``: the candidate spacings (coarse to fine), the dense reference's spacing, the
+    #: criterion (largest |z|, Poisson SDs), and the probe (dead-leaves images: how many, their seed)
+    auto_zone_spacings_deg: tuple = (4.0, 2.0, 1.0)
+    auto_zone_reference_deg: float = 0.5
+    auto_zone_criterion_z: float = 1.0
+    auto_zone_probe_images: int = 2
+    auto_zone_probe_seed: int = 0
 
 
 DEFAULTS = FrontEndDefaults()
@@ -125,9 +134,13 @@ def _check_convolution_memory(lin, n_kernels: int, padded_size, what: str) -> No
     )
 
 
+#: the memory a batch of optics zones' stacked windows may take in the zoned low-rank path (bytes)
+_ZONE_BATCH_BYTES = 1 << 29
+
+
 def _image_spectrum(lin, padding: str, padded_size) -> tuple:
     """``(rfft2 of the padded images (B, P, F1, F2), their means (B, P, 1, 1) or None)``: the forward half of
-    :meth:`FrontEnd._convolve_kernels`, shared by every kernel set on the same padded grid (the optics zones)."""
+    :meth:`FrontEnd._convolve_kernels`."""
     b, p, h, w = lin.shape
     hp, wp = padded_size
     mu = lin.mean(dim=(-2, -1), keepdim=True) if padding == "mean" else None  # (B, P, 1, 1)
@@ -157,6 +170,47 @@ class LowRankTables(NamedTuple):
     padded_size: tuple
     off_axis: torch.Tensor | None = None
     ambient_image: torch.Tensor | None = None
+
+
+class ZoneWindow(NamedTuple):
+    """Where one optics zone of a zoned front end is computed (:meth:`FrontEnd.zone_windows`).
+
+    Attributes:
+        zone: the zone's index k.
+        cones: ``(N_k,)`` the cones its merging weight reaches (weight > 0), among the sampler's N.
+        weights: ``(N_k,)`` their weights on the zone (float64).
+        output_box: ``(r0, r1, c0, c1)`` rows ``r0:r1`` and columns ``c0:c1`` of the image the cones read
+            (their aperture points' bilinear pixels).
+        input_box: the output box grown by the zone's PSF half-width on each side, clipped to the image: every
+            pixel whose light reaches the output box (beyond the image the optics' padding holds).
+        sampling: the cones' :class:`~retinatorch.mosaic.sampling.StaticSamplingTables` on the output box
+            (:func:`~retinatorch.mosaic.sampling.window_sampling_tables`).
+    """
+
+    zone: int
+    cones: torch.Tensor
+    weights: torch.Tensor
+    output_box: tuple
+    input_box: tuple
+    sampling: StaticSamplingTables
+
+
+class _ZoneBatch(NamedTuple):
+    """Zones convolved together by the zoned low-rank path (:meth:`FrontEnd._zone_batches`): their windows
+    ``(Hw, Ww)`` (the largest input box) at the corners of one ``(Hp, Wp)`` FFT grid, their kernels padded to one
+    odd size, and one CSR sampling matrix whose columns are the ``(zone, cone type, Hw, Ww)`` window pixels and
+    whose rows are (zone, cone) pairs: each row's cone, merging weight, zone slot, cone type and row sum."""
+
+    windows: tuple
+    window_size: tuple
+    kernel_px: int
+    grid: tuple
+    csr: tuple
+    row_cone: torch.Tensor
+    row_weight: torch.Tensor
+    row_slot: torch.Tensor
+    row_type: torch.Tensor
+    row_sum: torch.Tensor
 
 
 class ReceptorResponses(NamedTuple):
@@ -211,6 +265,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             raise TypeError(f"photocurrent must be a PhotocurrentODE or None, got {type(photocurrent).__name__}")
         problems = []
         grids = {"display": display.wavelengths_nm, "optics": optics.wavelengths_nm, "sampler": sampler.wavelengths_nm}
+        grids = {k: v.detach().to("cpu", torch.float64) for k, v in grids.items()}  # (stages in other dtypes)
         ref = grids["display"]
         for name, wl in grids.items():
             if wl.shape != ref.shape or not torch.allclose(wl, ref, rtol=0, atol=1e-9):
@@ -266,10 +321,10 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         self._derived = DerivedCache()
         if self.field_optics:
             self.merging_weights()  # every cone must be reached by a zone (a clear error now, not NaN later)
-        if self.image_size is not None and not self._has_trainable_parameters():
-            with torch.no_grad():
-                for zone in range(self.n_zones) if self.field_optics else (None,):
-                    self._kernel_spectra(torch.float64, self.sampler.wavelengths_nm.device, *self.image_size, zone=zone)
+        if self.image_size is not None and not self._has_trainable_parameters() and self.n_zones == 1:
+            with torch.no_grad():  # (zoned front ends build their windows' tables on first use, per dtype)
+                zone = 0 if self.field_optics else None
+                self._kernel_spectra(torch.float64, self.sampler.wavelengths_nm.device, *self.image_size, zone=zone)
 
     def _has_trainable_parameters(self) -> bool:
         return any(p.requires_grad for p in self.parameters())
@@ -328,14 +383,19 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             name, self._kernel_sources(zone), build, key=(h, w, dtype, device, o.irradiance_factor())
         )
 
-    def _ambient_kernels(self, o: WavefrontOptics, dtype, device, h: int, w: int) -> tuple:
-        """The ambient light's kernels as one more primary: their spectra ``(3R, 1, F1, F2)`` and sums ``(3R, 1)``
-        (with the off-axis falloff ``R`` the ambient radiance is the image ``R``); not cached."""
+    def _ambient_spatial_kernels(self, o: WavefrontOptics, dtype) -> torch.Tensor:
+        """The ambient light's kernels as one more primary, ``(3R, 1, K, K)`` (with the off-axis falloff ``R``
+        the ambient radiance is the image ``R``); not cached."""
         d, s = self.display, self.sampler
         spec = (s.qe_basis * s.delta_nm) * (o.lens_transmittance() * d.ambient_quanta) * o.irradiance_factor()
-        kern = torch.einsum("crl,lij->crij", spec.to(dtype), o.psf(dtype)).to(device)  # (3, R, K, K)
-        c, r, k, _ = kern.shape
-        return o.kernel_spectrum(kern.reshape(c * r, 1, k, k), (h, w)), kern.reshape(c * r, 1, -1).sum(-1)
+        kern = torch.einsum("crl,lij->crij", spec.to(dtype), o.psf(dtype))  # (3, R, K, K)
+        return kern.reshape(-1, 1, *kern.shape[-2:])
+
+    def _ambient_kernels(self, o: WavefrontOptics, dtype, device, h: int, w: int) -> tuple:
+        """:meth:`_ambient_spatial_kernels`' spectra ``(3R, 1, F1, F2)`` on the grid of ``(H, W)`` images and their
+        sums ``(3R, 1)``; not cached."""
+        kern = self._ambient_spatial_kernels(o, dtype).to(device)
+        return o.kernel_spectrum(kern, (h, w)), kern.flatten(-2).sum(-1)
 
     def _ambient_kernel_spectra(self, dtype, device, h: int, w: int):
         """:meth:`_ambient_kernels` of the optics on the moving path's grid (kept until a stage changes)."""
@@ -439,7 +499,9 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         off_axis_falloff: bool | None = None,
         rods: bool = False,
         subject=None,
-        zone_spacing_deg: float | None = None,
+        zone_spacing_deg: float | str | None = None,
+        zone_region_deg=None,
+        subtract_central_refraction: bool | None = None,
         params: FrontEndDefaults | None = None,
     ) -> FrontEnd:
         """A consistent standard human front end in one call.
@@ -478,7 +540,16 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         subject numbers. ``zone_spacing_deg``: None (default) uses the subject's optics measured at the mosaic
         centre for the whole image (one zone, shift-invariant: today's behaviour); a spacing builds a
         :class:`~retinatorch.optics.FieldOptics` of zones on ISETBio's hexagonal grid over the image, each measured
-        at its centre, mixed per cone as ISETBio's ``computeForOIensemble`` (:meth:`mean_excitations`).
+        at its centre, mixed per cone as ISETBio's ``computeForOIensemble`` (:meth:`mean_excitations`);
+        ``"auto"`` picks the coarsest of ``params.auto_zone_spacings_deg`` (4, 2, 1°) whose largest zoning error,
+        ``|z|`` in Poisson SDs (:func:`~retinatorch.shift_invariance_z`) on two dead-leaves images against a dense
+        reference at ``params.auto_zone_reference_deg`` (0.5°), stays below ``params.auto_zone_criterion_z`` (1),
+        else the reference (:func:`~retinatorch.auto_zone_spacing`); the measurements are kept in
+        ``fe.zone_spacing_choice``. It builds the reference's zones (one PSF per 0.43 deg² of field) and every tried
+        spacing's, so it costs about as much as building them. ``zone_region_deg``: ``(width, height)`` the zones
+        cover, centred on the image (None: the image; ISETBio's demos use 1° less than the mosaic), and
+        ``subtract_central_refraction`` (None: ISETBio's per-subject lists) go to the subject's optics
+        (:meth:`~retinatorch.optics.FieldOptics.from_polans`).
 
         Every argument left None takes its stage's default (:class:`~retinatorch.optics.WavefrontOpticsDefaults`,
         :class:`~retinatorch.mosaic.ConeMosaicSamplingDefaults`, :class:`~retinatorch.mosaic.ConeMosaicDefaults`)
@@ -545,8 +616,22 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             lens_age_years=observer.age_years,
             learnable=tuple(n for n in observer.learnable if n == "lens_density"),
         )
+        if subject is None and (zone_region_deg is not None or subtract_central_refraction is not None):
+            raise ValueError("zone_region_deg and subtract_central_refraction need a measured subject: pass subject=")
+        if zone_region_deg is not None and zone_spacing_deg is None:
+            raise ValueError("zone_region_deg needs zones: pass zone_spacing_deg= (a spacing or 'auto')")
         if subject is not None:
-            optics = cls._subject_optics(subject, zernike_um, zone_spacing_deg, pupil_diameter_mm, optics_kw)
+            optics_kw["subtract_central_refraction"] = subtract_central_refraction
+            if zone_region_deg is not None:
+                optics_kw["zone_region_deg"] = zone_region_deg
+        auto = isinstance(zone_spacing_deg, str)
+        if auto and zone_spacing_deg != "auto":
+            raise ValueError(f"zone_spacing_deg must be None, a spacing in degrees or 'auto', got {zone_spacing_deg!r}")
+        if auto and subject is None:
+            raise ValueError("zone_spacing_deg needs a measured subject across the field: pass subject=")
+        if subject is not None:  # ("auto": chosen once the mosaic is built)
+            spacing = params.auto_zone_reference_deg if auto else zone_spacing_deg
+            optics = cls._subject_optics(subject, zernike_um, spacing, pupil_diameter_mm, optics_kw)
         elif zone_spacing_deg is not None:
             raise ValueError("zone_spacing_deg needs a measured subject across the field: pass subject=")
         elif zernike_um is None:
@@ -656,7 +741,34 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             )
             if photocurrent is not None:
                 rod_pc = PhotocurrentODE(params="rod")
-        return cls(
+        choice = None
+        if auto:  # the coarsest spacing within the criterion against the reference built above, on this mosaic
+            from .scene import dead_leaves
+            from .shift_invariance import auto_zone_spacing
+
+            probe_rgb = dead_leaves(
+                max(h, w),
+                batch_size=params.auto_zone_probe_images,
+                generator=torch.Generator().manual_seed(params.auto_zone_probe_seed),
+            )[..., :h, :w]
+            built = {params.auto_zone_reference_deg: cls(disp, optics, sampler)}
+
+            def make(spacing):
+                if spacing not in built:
+                    built[spacing] = cls(
+                        disp, cls._subject_optics(subject, None, spacing, pupil_diameter_mm, optics_kw), sampler
+                    )
+                return built[spacing]
+
+            choice = auto_zone_spacing(
+                make,
+                probe_rgb,
+                spacings_deg=params.auto_zone_spacings_deg,
+                reference_spacing_deg=params.auto_zone_reference_deg,
+                criterion=params.auto_zone_criterion_z,
+            )
+            optics = choice.front_end.optics
+        fe = cls(
             disp,
             optics,
             sampler,
@@ -666,6 +778,10 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             rod_sampler=rod_sampler,
             rod_photocurrent=rod_pc,
         )
+        #: with ``zone_spacing_deg="auto"``, the choice (:class:`~retinatorch.shift_invariance.ZoneSpacingChoice`:
+        #: the spacing and each tried spacing's measured zoning error); else None
+        fe.zone_spacing_choice = choice
+        return fe
 
     # ------------------------------------------------------------------ paths
     def _check_rgb(self, rgb: torch.Tensor) -> torch.Tensor:
@@ -818,42 +934,230 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         s = self.sampler
         if eye_positions_deg is not None:
             return self._moving_excitations(rgb, eye_positions_deg, eye_interpolation)
-        if not self.field_optics:
-            tables = self.lowrank_tables(h, w, rgb.dtype, rgb.device)
+        if not self.field_optics or self.n_zones == 1:  # one zone's weights are all 1: the plain path
+            tables = self.lowrank_tables(h, w, rgb.dtype, rgb.device, zone=0 if self.field_optics else None)
             return s.excitations_from_reduced(self._reduced_lowrank(rgb, tables), tables=tables.sampling)
-        tables = [self.lowrank_tables(h, w, rgb.dtype, rgb.device, zone=k) for k in range(self.n_zones)]
-        weights = self.merging_weights().to(dtype=rgb.dtype, device=rgb.device)  # (K, N)
+        return self._zoned_excitations(rgb)
+
+    @torch.compiler.disable
+    def zone_windows(self, h: int, w: int) -> list:
+        r"""Where each optics zone is computed for ``(H, W)`` images: a :class:`ZoneWindow` per zone that reaches a
+        cone (kept until the cone positions, the sampling or the zones change).
+
+        A zone's merging weight is zero beyond one spacing from its centre, so its excitations are needed only for
+        the cones within it, and its retinal image only over their pixels (the output box); that image depends
+        only on the display image within the PSF's half-width of it (the input box). Convolving each zone over its
+        input box alone (:meth:`mean_excitations`) gives the same excitations as over the whole image, at a cost
+        that grows with the field's area times the number of zones over each point (about 3.6 for the raised
+        cosine on the hexagonal grid), not with K times the whole image.
+        """
+        if not self.field_optics:
+            raise ValueError("zone_windows needs field optics (a FieldOptics front end)")
+        full = self.sampler.static_sampling_tables(h, w)
+        weights = self.merging_weights()
+        kernel_px = tuple(self.optics.zone_optics(k).psf_size_px for k in range(self.n_zones))
+
+        def build():
+            windows = []
+            for k in range(self.n_zones):
+                cones = torch.nonzero(weights[k] > 0).flatten()
+                if cones.numel() == 0:
+                    continue  # a zone over no cone (the mosaic is smaller than the zones' region)
+                sampling, (r0, r1, c0, c1) = window_sampling_tables(full, cones)
+                m = kernel_px[k] // 2
+                box = (max(r0 - m, 0), min(r1 + m, h), max(c0 - m, 0), min(c1 + m, w))
+                windows.append(ZoneWindow(k, cones, weights[k, cones], (r0, r1, c0, c1), box, sampling))
+            return windows
+
+        sources = tuple(t for triplet in full.csr for t in triplet) + (weights,)
+        return self._derived.get("zone_windows", sources, build, key=(h, w, kernel_px))
+
+    def _zone_batches(self, h: int, w: int, per_batch: int) -> list:
+        """The zones of :meth:`zone_windows` in :class:`_ZoneBatch` es of ``per_batch``, each convolved on one
+        shared grid and sampled by one CSR matrix (kept until the windows change)."""
+        windows = self.zone_windows(h, w)
+
+        def build():
+            batches = []
+            for start in range(0, len(windows), per_batch):
+                group = tuple(windows[start : start + per_batch])
+                hw = max(i1 - i0 for (i0, i1, _, _) in (win.input_box for win in group))
+                ww = max(j1 - j0 for (_, _, j0, j1) in (win.input_box for win in group))
+                kernel_px = max(self.zone_optics(win.zone).psf_size_px for win in group)
+                crows, cols, vals, rows, offset = [], [], [], [], 0
+                for slot, win in enumerate(group):
+                    (i0, _, j0, _), (r0, _, c0, c1) = win.input_box, win.output_box
+                    for c, ((crow, col, val), index) in enumerate(zip(win.sampling.csr, win.sampling.cone_index)):
+                        row, px = col // (c1 - c0) + (r0 - i0), col % (c1 - c0) + (c0 - j0)
+                        cols.append(((slot * 3 + c) * hw + row) * ww + px)
+                        vals.append(val)
+                        crows.append(crow[1:] + offset)
+                        offset += int(crow[-1])
+                        n = index.numel()
+                        sums = torch.zeros(n, dtype=val.dtype).index_add_(
+                            0, torch.repeat_interleave(torch.arange(n), crow.diff()), val
+                        )
+                        rows.append((win.cones[index], win.weights[index], torch.full((n,), slot), c, sums))
+                batches.append(
+                    _ZoneBatch(
+                        group,
+                        (hw, ww),
+                        kernel_px,
+                        self.optics.zone_optics(group[0].zone).fft_shape((hw, ww), kernel_px),
+                        (torch.cat([crows[0].new_zeros(1)] + crows), torch.cat(cols), torch.cat(vals)),
+                        torch.cat([r[0] for r in rows]),
+                        torch.cat([r[1] for r in rows]),
+                        torch.cat([r[2] for r in rows]),
+                        torch.cat([torch.full_like(r[2], r[3]) for r in rows]),
+                        torch.cat([r[4] for r in rows]),
+                    )
+                )
+            return batches
+
+        sources = tuple(win.cones for win in windows) + tuple(win.sampling.csr[0][2] for win in windows)
+        return self._derived.get("zone_batches", sources, build, key=(h, w, per_batch))
+
+    def _zone_kernel_spectra(self, batch: _ZoneBatch, dtype, device) -> tuple:
+        """A batch of zones' effective kernels zero-padded to the batch's PSF size and transformed on its grid:
+        ``(G, 3R, P, F1, F2)``, their sums ``(G, 3R, P)``, and the ambient light's kernels' ``(G, 3R, 1, F1, F2)``
+        and sums (None without the off-axis falloff; kept until a stage changes)."""
+        optics = [self.zone_optics(win.zone) for win in batch.windows]
+        falloff = self.optics.off_axis_falloff
+
+        def spectrum(o, kern):
+            m = (batch.kernel_px - kern.shape[-1]) // 2
+            kern = nn.functional.pad(kern.to(device), (m, m, m, m))
+            return o.kernel_spectrum(kern, batch.window_size), kern.flatten(-2).sum(-1)
+
+        def build():
+            image, ambient = [], []
+            for win, o in zip(batch.windows, optics):
+                kern = self.effective_kernels(dtype, zone=win.zone)  # (3, R, P, k, k)
+                image.append(spectrum(o, kern.reshape(-1, *kern.shape[2:])))
+                if falloff:
+                    ambient.append(spectrum(o, self._ambient_spatial_kernels(o, dtype)))
+            stack = [torch.stack([sp[i] for sp in image]) for i in (0, 1)]
+            stack += [torch.stack([sp[i] for sp in ambient]) for i in (0, 1)] if falloff else [None, None]
+            return tuple(stack)
+
+        sources = tuple(t for win in batch.windows for t in self._kernel_sources(win.zone))
+        factors = tuple(o.irradiance_factor() for o in optics)
+        return self._derived.get(
+            f"zone_kernels{batch.windows[0].zone}",
+            sources,
+            build,
+            key=(
+                tuple(win.zone for win in batch.windows),
+                batch.grid,
+                batch.kernel_px,
+                dtype,
+                device,
+                factors,
+                falloff,
+            ),
+        )
+
+    @staticmethod
+    def _sample_zone_batch(batch: _ZoneBatch, x: torch.Tensor, otf: torch.Tensor, mu, sums) -> torch.Tensor:
+        r"""``(rows, B, R)``: each batch row's cone sampling of :math:`\sum_p x_p \circledast K_{k,c,r,p}` (its zone
+        k, its cone type c), over the zones' windows of ``x`` ``(B, P, H, W)`` (the mean ``mu`` ``(B, P, 1, 1)``
+        removed, or None), plus what the mean contributes through the kernels' ``sums`` ``(G, 3R, P)``."""
+        g, (hw, ww), (hp, wp) = len(batch.windows), batch.window_size, batch.grid
+        b, p = x.shape[:2]
+        stack = x.new_zeros(g, b, p, hp, wp)  # each window at the corner of its zero-padded grid
+        for slot, win in enumerate(batch.windows):
+            i0, i1, j0, j1 = win.input_box
+            stack[slot, :, :, : i1 - i0, : j1 - j0] = x[..., i0:i1, j0:j1]
+        xf = torch.fft.rfft2(stack)  # (G, B, P, F1, F2)
+        spec = xf[:, :, None, 0] * otf[:, None, :, 0]  # (G, B, 3R, F1, F2)
+        for kk in range(1, p):
+            spec.addcmul_(xf[:, :, None, kk], otf[:, None, :, kk])
+        r = otf.shape[1] // 3
+        y = torch.fft.irfft2(spec, s=(hp, wp)).reshape(g, b, 3, r, hp, wp)[..., :hw, :ww]
+        dense = y.permute(0, 2, 4, 5, 1, 3).reshape(g * 3 * hw * ww, b * r)  # one copy: (zone, type, pixel) x (B·R)
+        z = csr_matmul(*batch.csr, dense, batch.row_cone.numel()).reshape(-1, b, r)
+        if mu is not None:  # the sampling is linear: the mean's uniform image adds mean x sum x the row's weights
+            term = torch.einsum("bp,gop->gbo", mu[..., 0, 0], sums).reshape(g, b, 3, r)
+            slot, kind = batch.row_slot.to(x.device), batch.row_type.to(x.device)
+            z = z + term[slot, :, kind] * batch.row_sum.to(dtype=x.dtype, device=x.device)[:, None, None]
+        return z
+
+    def _zoned_excitations(self, rgb: torch.Tensor) -> torch.Tensor:
+        r""":meth:`mean_excitations` with field optics: :math:`E_n = \sum_k w_{kn} E_n^{(k)}`, each zone's low-rank
+        path convolved over its window alone (:meth:`zone_windows`), the windows of a batch of zones stacked on one
+        grid (one forward and one inverse FFT call, one sparse sampling): the same numbers as K passes over the whole
+        image, since the windows hold every pixel whose light reaches the zone's cones."""
+        s = self.sampler
         if not self.display.is_linear:
-            self._reduced_lowrank(rgb, tables[0])  # raises its error
-        lin = self.display.linear_intensities(rgb)
+            self._reduced_lowrank(rgb, self.lowrank_tables(*rgb.shape[-2:], rgb.dtype, rgb.device, zone=0))  # raises
+        h, w = rgb.shape[-2:]
+        dtype, device = rgb.dtype, rgb.device
+        full = s.static_sampling_tables(h, w)
+        lin = self.display.linear_intensities(rgb)  # (B, P, H, W)
         scale = self.display.luminance_scale(lin)
-        if tables[0].off_axis is not None:  # the zones share the image's field position, so its falloff
-            lin = lin * tables[0].off_axis
         b, p = lin.shape[:2]
         if b == 0:
             return lin.new_zeros(0, s.n_cones) + lin.sum()
-        spectra = {}  # the P forward FFTs, once per padded grid (zones whose PSF supports agree share one)
-        out = 0
-        for k, t in enumerate(tables):
-            if t.padded_size not in spectra:
-                _check_convolution_memory(lin, 3 * t.sampling.rank, t.padded_size, "zoned low-rank path")
-                spectra[t.padded_size] = _image_spectrum(lin, self.optics.padding, t.padded_size)
-            y = self._convolve_kernels(
-                lin,
-                t.otf[None],
-                t.sums[None],
-                t.const,
-                self.optics.padding,
-                t.padded_size,
-                spectrum=spectra[t.padded_size],
-            )
-            if t.ambient_image is not None:
-                y = y + t.ambient_image
-            if scale is not None:
-                y = y * scale.reshape(-1, 1, 1, 1)
-            reduced = y.reshape(b, 3, t.sampling.rank, h, w)
-            out = out + weights[k] * s.excitations_from_reduced(reduced, tables=t.sampling)
-        return out
+        off_axis = None
+        if self.optics.off_axis_falloff:  # the zones share the image's field position, so its falloff
+            off_axis = self.optics.zone_optics(0).off_axis_factor((h, w), dtype, device)
+            lin = lin * off_axis
+        padding = self.optics.padding
+        mu = lin.mean(dim=(-2, -1), keepdim=True) if padding == "mean" else None  # the whole image's mean pads it
+        x = lin - mu if mu is not None else lin
+        r = full.rank
+        windows = self.zone_windows(h, w)
+        area = max((i1 - i0) * (j1 - j0) for (i0, i1, j0, j1) in (win.input_box for win in windows))
+        # one image's share of a zone in a batch: its window, its spectra, the 3R products and inverse transforms;
+        # the zones are batched for one image (so the batches, and their cached tables, do not depend on B) and
+        # the images go through them in chunks that keep a batch within the budget
+        per_zone = lin.element_size() * (4 * p + 8 * 3 * r) * area
+        per_batch = int(max(1, min(len(windows), _ZONE_BATCH_BYTES // per_zone)))
+        images = int(max(1, _ZONE_BATCH_BYTES // (per_zone * per_batch)))
+        coeff = full.coefficients.to(dtype=dtype, device=device)
+        aperture = full.scale.to(dtype=dtype, device=device) if full.scale.ndim else full.scale
+        out = []
+        for i in range(0, b, images):
+            xi, mui = x[i : i + images], None if mu is None else mu[i : i + images]
+            part = lin.new_zeros(s.n_cones, xi.shape[0])
+            for batch in self._zone_batches(h, w, per_batch):
+                otf, sums, amb_otf, amb_sums = self._zone_kernel_spectra(batch, dtype, device)
+                _check_convolution_memory(
+                    x.new_empty(len(batch.windows) * xi.shape[0], p, 1, 1), 3 * r, batch.grid, "zoned low-rank path"
+                )
+                z = self._sample_zone_batch(batch, xi, otf, mui, sums)
+                z = z + self._zone_ambient(batch, off_axis, amb_otf, amb_sums, dtype, device)
+                cone = batch.row_cone.to(device)
+                e = (z * coeff[cone][:, None]).sum(-1)  # (rows, B)
+                weight = batch.row_weight.to(dtype=dtype, device=device)
+                weight = weight * (aperture[cone] if full.scale.ndim else aperture)
+                part = part.index_add(0, cone, e * weight[:, None])
+            out.append(part.T)
+        out = torch.cat(out) if len(out) > 1 else out[0]
+        return out * scale.reshape(-1, 1) if scale is not None else out
+
+    def _zone_ambient(self, batch: _ZoneBatch, off_axis, amb_otf, amb_sums, dtype, device) -> torch.Tensor:
+        """``(rows, 1, R)``: the ambient light's sampled reduced images of a batch's rows: uniform without the
+        falloff (:meth:`ambient_term`), else the falloff image ``R`` through the ambient kernels (kept until a
+        stage changes)."""
+
+        def build():
+            if off_axis is None:
+                const = torch.stack([self.ambient_term(dtype, zone=win.zone) for win in batch.windows]).to(device)
+                slot, kind = batch.row_slot.to(device), batch.row_type.to(device)
+                z = const[slot, kind] * batch.row_sum.to(dtype=dtype, device=device)[:, None]
+                return z[:, None]
+            image = off_axis[None, None]
+            mu = image.mean(dim=(-2, -1), keepdim=True) if self.optics.padding == "mean" else None
+            return self._sample_zone_batch(batch, image - mu if mu is not None else image, amb_otf, mu, amb_sums)
+
+        sources = tuple(t for win in batch.windows for t in self._kernel_sources(win.zone)) + (off_axis, batch.row_cone)
+        return self._derived.get(
+            f"zone_ambient{batch.windows[0].zone}",
+            sources,
+            build,
+            key=(tuple(win.zone for win in batch.windows), batch.grid, dtype, device, off_axis is None),
+        )
 
     def eye_interpolation_for(self) -> str:
         """What ``eye_interpolation="auto"`` uses: ``"band-limited"`` where the pixel grid resolves the retinal image
@@ -1410,7 +1714,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         return y.reshape(n, c, r, h, w)
 
     @staticmethod
-    def _convolve_kernels(lin, otf, sums, const, padding: str, padded_size, phase=None, spectrum=None) -> torch.Tensor:
+    def _convolve_kernels(lin, otf, sums, const, padding: str, padded_size, phase=None) -> torch.Tensor:
         """``Σ_p lin_p ⊛ K_{o,p} + A_o`` ``(B, 3R, H, W)``: the low-rank path's convolution, for kernels shared by
         the batch (leading dimension 1) or one set per image (B).
 
@@ -1423,11 +1727,10 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             padded_size: ``(Hp, Wp)``.
             phase: ``(B, F1, F2)`` per-image phase ramps (:func:`~retinatorch.optics.shift.shift_phase`) that shift
                 each image's result, or None.
-            spectrum: ``_image_spectrum`` of ``lin`` when computed already (it is then not recomputed).
         """
         b, p, h, w = lin.shape
         hp, wp = padded_size
-        xf, mu = _image_spectrum(lin, padding, padded_size) if spectrum is None else spectrum
+        xf, mu = _image_spectrum(lin, padding, padded_size)
         if mu is not None:
             const = const + torch.einsum("bp,bop->bo", mu[..., 0, 0], sums.expand(b, -1, -1))
         if phase is not None:  # the shift commutes with the kernels: applied to the P image spectra, not 3R

@@ -27,13 +27,15 @@ Example:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import NamedTuple
 
 import torch
 
 from . import _checks
 from .frontend import FrontEnd
 
-__all__ = ["shift_invariance_z", "shift_invariant_field_deg"]
+__all__ = ["ZoneSpacingChoice", "auto_zone_spacing", "shift_invariance_z", "shift_invariant_field_deg"]
 
 
 def _check_pair(front_end_a, front_end_b) -> None:
@@ -121,3 +123,72 @@ def shift_invariant_field_deg(
     if not math.isfinite(radius):
         raise ValueError(f"the mosaic's positions are not finite, got a radius of {radius}")
     return {"radius_deg": radius, "diameter_deg": 2 * radius, "limited": limited, "z": z, "distance_deg": dist}
+
+
+class ZoneSpacingChoice(NamedTuple):
+    """What :func:`auto_zone_spacing` returns.
+
+    Attributes:
+        spacing_deg: the chosen zone spacing, degrees.
+        front_end: the front end built with it.
+        table: ``((spacing_deg, n_zones, max_abs_z), ...)``: each tried spacing's zoning error, the largest
+            ``|z|`` over the cones and images against the reference, coarse to fine, up to the chosen one.
+        reference_spacing_deg: the dense reference's spacing.
+        reference: the reference front end.
+    """
+
+    spacing_deg: float
+    front_end: FrontEnd
+    table: tuple
+    reference_spacing_deg: float
+    reference: FrontEnd
+
+
+def auto_zone_spacing(
+    make_front_end: Callable[[float], FrontEnd],
+    rgb: torch.Tensor,
+    *,
+    spacings_deg,
+    reference_spacing_deg: float,
+    criterion: float = 1.0,
+) -> ZoneSpacingChoice:
+    r"""The coarsest optics-zone spacing whose zoning error stays below ``criterion`` Poisson SDs.
+
+    Each candidate spacing :math:`s` (coarse to fine) gives a front end whose excitations :math:`E^{(s)}` are
+    compared with a dense reference's :math:`E^{ref}` (spacing ``reference_spacing_deg``, on the same mosaic):
+    :math:`\max_{n,b} |E^{ref}_{bn} - E^{(s)}_{bn}| / \sqrt{E^{ref}_{bn}}` (:func:`shift_invariance_z`). The first
+    spacing below the criterion is chosen; when none is, the reference itself. This is what
+    ``FrontEnd.human(zone_spacing_deg="auto")`` runs, on dead-leaves images (the chapter's criterion, section 3.1.2).
+
+    Args:
+        make_front_end: builds a front end for a zone spacing (degrees), always on the same cone mosaic.
+        rgb: ``(B, P, H, W)`` the probe images.
+        spacings_deg: the candidates, strictly decreasing, each > ``reference_spacing_deg``.
+        reference_spacing_deg: the dense reference's spacing, > 0.
+        criterion: the largest ``|z|`` allowed, > 0.
+
+    Returns:
+        :class:`ZoneSpacingChoice`.
+
+    Raises:
+        ValueError: bad spacings or criterion.
+    """
+    crit = _checks.check_positive_scalar(criterion, "criterion")
+    ref_s = _checks.check_positive_scalar(reference_spacing_deg, "reference_spacing_deg")
+    cands = tuple(float(v) for v in spacings_deg)
+    if not cands or any(not math.isfinite(v) or v <= ref_s for v in cands) or list(cands) != sorted(cands)[::-1]:
+        raise ValueError(
+            f"spacings_deg must be strictly decreasing, finite and above reference_spacing_deg={ref_s:g}, got {cands}"
+        )
+    if len(set(cands)) != len(cands):
+        raise ValueError(f"spacings_deg must be strictly decreasing, got {cands}")
+    reference = make_front_end(ref_s)
+    table = []
+    with torch.no_grad():
+        for spacing in cands:
+            fe = make_front_end(spacing)
+            z = float(shift_invariance_z(reference, fe, rgb).abs().max()) if rgb.shape[0] else 0.0
+            table.append((spacing, fe.n_zones, z))
+            if z < crit:
+                return ZoneSpacingChoice(spacing, fe, tuple(table), ref_s, reference)
+    return ZoneSpacingChoice(ref_s, reference, tuple(table), ref_s, reference)

@@ -112,6 +112,29 @@ def test_human_builds_it_and_bad_input_is_clear():
         subject=("polans", 6),
     )
     assert not single.field_optics  # None: one eye measured at the mosaic centre, today's behaviour
+    # the zone region and the central refraction reach the subject's optics (reference: FieldOptics built directly)
+    kw = dict(image_size=SIZE, field_of_view_deg=SIZE[1] * PIX, wavelengths_nm=WL, mosaic_center_deg=(5.0, 0.0))
+    region = rt.FrontEnd.human(subject=("polans", 6), zone_spacing_deg=0.8, zone_region_deg=(1.2, 0.4), **kw)
+    direct = rt.FieldOptics.from_polans(
+        6,
+        wavelengths_nm=WL,
+        pixel_size_deg=PIX,
+        image_size=SIZE,
+        image_center_deg=(5.0, 0.0),
+        zone_spacing_deg=0.8,
+        zone_region_deg=(1.2, 0.4),
+    )
+    torch.testing.assert_close(region.optics.zone_centers_deg, direct.zone_centers_deg, rtol=0, atol=0)
+    assert region.n_zones == 2 != fe.n_zones  # the image's region holds 5
+    raw = rt.FrontEnd.human(subject=("polans", 6), subtract_central_refraction=False, **kw)
+    torch.testing.assert_close(
+        raw.optics.zernike_um, rt.WavefrontOptics.polans_zernike(6, (5.0, 0.0), subtract_central_refraction=False)
+    )
+    assert not torch.allclose(raw.optics.zernike_um, single.optics.zernike_um)  # subject 6 is on ISETBio's list
+    with pytest.raises(ValueError, match="zone_region_deg needs zones"):
+        rt.FrontEnd.human(subject=("polans", 6), zone_region_deg=(0.8, 0.4), **kw)
+    with pytest.raises(ValueError, match="need a measured subject"):
+        rt.FrontEnd.human(subtract_central_refraction=False, **kw)
     torch.testing.assert_close(single.optics.zernike_um, rt.WavefrontOptics.polans_zernike(6, (5.0, 0.0)))
     with pytest.raises(ValueError, match="subject must be"):
         rt.FrontEnd.human(image_size=SIZE, field_of_view_deg=1.6, subject=("thibos", 1))
@@ -133,3 +156,53 @@ def test_human_builds_it_and_bad_input_is_clear():
     sampler = rt.ConeMosaicSampling(mosaic, wavelengths_nm=WL, pixel_size_deg=PIX, image_size=SIZE)
     with pytest.raises(ValueError, match="reached by no zone"):
         rt.FrontEnd(rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=WL), fo, sampler)
+
+
+def test_windows_are_exact_and_smaller_than_the_image():
+    # issue #16 §3: each zone is convolved over its cones' window (+ its PSF half-width) alone. Reference: K
+    # low-rank passes over the whole image through the public per-zone tables, mixed with the merging weights
+    # (the definition), and the K spectral passes; the windows hold every pixel whose light reaches the zone's
+    # cones, so only round-off differs (float64)
+    size = (16, 112)  # 0.8 x 5.6 deg around (5, 0)
+    fo = rt.FieldOptics.from_polans(
+        6, wavelengths_nm=WL, pixel_size_deg=PIX, image_size=size, image_center_deg=(5.0, 0.0), zone_spacing_deg=1.2
+    )
+    mosaic = rt.ConeMosaic.generate(size_deg=(5.2, 0.5), center_deg=(5.0, 0.0), seed=1)
+    sampler = rt.ConeMosaicSampling(mosaic, wavelengths_nm=WL, pixel_size_deg=PIX, image_size=size)
+    fe = rt.FrontEnd(rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=WL), fo, sampler)
+    assert sampler.qe_rank > 1  # the eccentricity-varying cones' quantal efficiency: several ranks per type
+    windows = fe.zone_windows(*size)
+    assert len(windows) == fe.n_zones == 5
+    for win in windows:  # a zone's cones lie within one spacing of its centre: 2 spacings + an aperture wide
+        (_, _, c0, c1), (_, _, j0, j1) = win.output_box, win.input_box
+        assert c1 - c0 <= 2 * 1.2 / PIX + 3 and j1 - j0 <= c1 - c0 + fo.zone_optics(win.zone).psf_size_px - 1
+        assert j1 - j0 < 0.7 * size[1]  # so no zone reads the whole image
+    rgb = torch.rand(2, 3, *size, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+    out = fe(rgb)
+    w = fe.merging_weights()
+    ref = 0
+    for k in range(fe.n_zones):
+        t = fe.lowrank_tables(*size, torch.float64, "cpu", zone=k)
+        ref = ref + w[k] * sampler.excitations_from_reduced(fe.reduced_images_lowrank(rgb, tables=t), tables=t.sampling)
+    torch.testing.assert_close(out, ref, rtol=1e-11, atol=0)
+    torch.testing.assert_close(out, fe.forward_spectral(rgb), rtol=1e-10, atol=0)
+    # a memory budget of one zone and one image at a time (zones batched one by one, images in chunks of one):
+    # the same numbers (the budget only splits the same sums)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(rt.frontend, "_ZONE_BATCH_BYTES", 1)
+        torch.testing.assert_close(fe(rgb), out, rtol=1e-12, atol=0)
+    # gradients to the image through the windows equal the whole-image passes' (the crops are exact)
+    x = rgb[:1].clone().requires_grad_(True)
+    (fe(x) * torch.linspace(0, 1, sampler.n_cones, dtype=torch.float64)).sum().backward()
+    g = x.grad.clone()
+    x.grad = None
+    ref1 = sum(
+        w[k]
+        * sampler.excitations_from_reduced(
+            fe.reduced_images_lowrank(x, tables=fe.lowrank_tables(*size, torch.float64, "cpu", zone=k)),
+            tables=fe.lowrank_tables(*size, torch.float64, "cpu", zone=k).sampling,
+        )
+        for k in range(fe.n_zones)
+    )
+    (ref1 * torch.linspace(0, 1, sampler.n_cones, dtype=torch.float64)).sum().backward()
+    torch.testing.assert_close(g, x.grad, rtol=1e-10, atol=1e-30)

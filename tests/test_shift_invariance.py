@@ -68,3 +68,49 @@ def test_bad_input(pair):
         rt.shift_invariance_z(a, "optics", rgb)
     with pytest.raises(ValueError, match="criterion"):
         rt.shift_invariant_field_deg(b, a, rgb, center_deg=(0, 0), criterion=0.0)
+
+
+def test_auto_zone_spacing_picks_the_coarsest_within_the_criterion():
+    # issue #16 §4: "auto" = the coarsest spacing whose zoning error stays below the criterion against a dense
+    # reference. Reference for the check: the z of each tried front end against the reference, computed here
+    # directly, and the rule applied by hand
+    wl = rt.wavelengths_nm(450, 650, 100)
+    kw = dict(
+        image_size=(12, 40),
+        field_of_view_deg=1.6,
+        wavelengths_nm=wl,
+        mosaic_center_deg=(8.0, 0.0),
+        subject=("polans", 6),
+    )
+    built = {}
+
+    def make(spacing):
+        if spacing not in built:
+            built[spacing] = rt.FrontEnd.human(zone_spacing_deg=spacing, **kw)
+        return built[spacing]
+
+    fe = rt.FrontEnd.human(zone_spacing_deg="auto", **kw)
+    choice = fe.zone_spacing_choice
+    assert isinstance(choice, rt.ZoneSpacingChoice) and choice.reference_spacing_deg == 0.5
+    spacings = [row[0] for row in choice.table]
+    assert spacings == list(rt.frontend.DEFAULTS.auto_zone_spacings_deg[: len(spacings)])
+    ref = built[0.5] = choice.reference
+    assert ref.optics.zone_spacing_deg == 0.5 and ref.n_zones > 1
+    built[choice.spacing_deg] = choice.front_end
+    rgb = rt.scene.dead_leaves(40, batch_size=2, generator=torch.Generator().manual_seed(0))[..., :12, :40]
+    for spacing, n_zones, z in choice.table:
+        assert make(spacing).n_zones == n_zones
+        assert z == pytest.approx(float(rt.shift_invariance_z(ref, make(spacing), rgb).abs().max()), rel=1e-9)
+    within = [row for row in choice.table if row[2] < 1.0]
+    assert (within and choice.spacing_deg == within[0][0]) or (not within and choice.spacing_deg == 0.5)
+    assert all(row[2] >= 1.0 for row in choice.table[:-1])  # it stopped at the first spacing within
+    assert fe.optics.zone_spacing_deg == choice.spacing_deg
+    # extremes: a loose criterion takes the coarsest candidate, an impossible one the reference
+    loose = rt.auto_zone_spacing(make, rgb, spacings_deg=(4.0, 1.0), reference_spacing_deg=0.5, criterion=1e9)
+    assert loose.spacing_deg == 4.0 and len(loose.table) == 1
+    tight = rt.auto_zone_spacing(make, rgb, spacings_deg=(1.0,), reference_spacing_deg=0.5, criterion=1e-12)
+    assert tight.spacing_deg == 0.5 and tight.front_end is ref and tight.table[0][2] > 0
+    with pytest.raises(ValueError, match="spacings_deg"):
+        rt.auto_zone_spacing(make, rgb, spacings_deg=(1.0, 2.0), reference_spacing_deg=0.5)
+    with pytest.raises(ValueError, match="zone_spacing_deg"):
+        rt.FrontEnd.human(zone_spacing_deg="dense", **kw)

@@ -63,6 +63,7 @@ __all__ = [
     "bilinear_sampling_csr",
     "check_irradiance",
     "photon_noise",
+    "window_sampling_tables",
     "NOISE",
     "POISSON_EXACT_LIMIT",
 ]
@@ -298,6 +299,8 @@ class StaticSamplingTables(NamedTuple):
         scale: ``(N,)`` integration time × aperture area, s·m².
         rank: R.
         image_size: ``(H, W)``.
+        n_cones: the number of cones the tables give (None: all the sampler's N; a subset's size for
+            :func:`window_sampling_tables`, whose ``cone_index`` then index that subset).
     """
 
     csr: tuple
@@ -306,6 +309,72 @@ class StaticSamplingTables(NamedTuple):
     scale: torch.Tensor
     rank: int
     image_size: tuple
+    n_cones: int | None = None
+
+
+def window_sampling_tables(tables: StaticSamplingTables, cones: torch.Tensor) -> tuple:
+    r"""The sampling of a subset of the cones from the crop of the image they read: the tables of ``cones`` for
+    the bounding box of their aperture points' pixels, and that box.
+
+    With ``(tables, (r0, r1, c0, c1)) = window_sampling_tables(full, cones)``,
+    ``sampler.excitations_from_reduced(reduced[..., r0:r1, c0:c1], tables=tables)`` equals
+    ``sampler.excitations_from_reduced(reduced, tables=full)[:, cones]``: the same sums over the same pixels, so
+    a caller that needs only these cones needs only that crop of the image (the zoned front end convolves each
+    optics zone over its cones' window, :meth:`~retinatorch.FrontEnd.mean_excitations`).
+
+    Args:
+        tables: :meth:`ConeMosaicSampling.static_sampling_tables` of the whole ``(H, W)`` image.
+        cones: ``(N',)`` distinct indices among the sampler's N cones (int64, not empty); the result keeps this
+            order.
+
+    Returns:
+        ``(StaticSamplingTables, (r0, r1, c0, c1))``: the tables of the N' cones (``image_size`` =
+        ``(r1 - r0, c1 - c0)``, ``n_cones`` = N', ``cone_index`` into the N' cones), and the box's rows
+        ``r0:r1`` and columns ``c0:c1`` in the whole image.
+
+    Raises:
+        TypeError: ``cones`` is not an integer tensor.
+        ValueError: ``cones`` is empty or outside ``0..N-1``.
+    """
+    if not isinstance(cones, torch.Tensor) or cones.dtype not in (torch.int64, torch.int32) or cones.ndim != 1:
+        raise TypeError(f"cones must be a 1-D int64 tensor of cone indices, got {cones!r}")
+    n = int(tables.coefficients.shape[0])
+    if cones.numel() == 0 or int(cones.min()) < 0 or int(cones.max()) >= n:
+        raise ValueError(f"cones must be a non-empty set of indices in 0..{n - 1}, got {cones.tolist()[:8]}")
+    h, w = tables.image_size
+    device = tables.coefficients.device
+    cones = cones.to(device=device, dtype=torch.int64)
+    local = torch.full((n,), -1, dtype=torch.int64, device=device)
+    local[cones] = torch.arange(cones.numel(), device=device)  # each cone's position in the subset, or -1
+    parts, pix_min, pix_max = [], [h, w], [-1, -1]
+    for (crow, col, val), index in zip(tables.csr, tables.cone_index):
+        pos = local[index]  # (N_c,) this type's cones in the subset
+        keep_rows = torch.nonzero(pos >= 0).flatten()
+        counts = (crow[1:] - crow[:-1])[keep_rows]
+        starts = crow[:-1][keep_rows]
+        entry = torch.repeat_interleave(starts, counts) + (
+            torch.arange(int(counts.sum()), device=device) - torch.repeat_interleave(counts.cumsum(0) - counts, counts)
+        )  # the kept rows' entries, in row order
+        parts.append((keep_rows, counts, col[entry], val[entry], pos[keep_rows]))
+        if entry.numel():
+            rows, cols = col[entry] // w, col[entry] % w
+            pix_min = [min(pix_min[0], int(rows.min())), min(pix_min[1], int(cols.min()))]
+            pix_max = [max(pix_max[0], int(rows.max())), max(pix_max[1], int(cols.max()))]
+    r0, c0 = pix_min
+    r1, c1 = pix_max[0] + 1, pix_max[1] + 1
+    wh, ww = r1 - r0, c1 - c0
+    csr, index = [], []
+    for _, counts, col, val, pos in parts:
+        crow = torch.cat([counts.new_zeros(1), counts.cumsum(0)])
+        csr.append((crow, (col // w - r0) * ww + (col % w - c0), val.clone()))
+        index.append(pos)
+    scale = tables.scale
+    if isinstance(scale, torch.Tensor) and scale.ndim:
+        scale = scale[cones]
+    window = StaticSamplingTables(
+        tuple(csr), tuple(index), tables.coefficients[cones], scale, tables.rank, (wh, ww), int(cones.numel())
+    )
+    return window, (r0, r1, c0, c1)
 
 
 class ConeMosaicSampling(DerivedStateMixin, nn.Module):
@@ -927,7 +996,8 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
 
     def _sample_static(self, reduced: torch.Tensor, tables: StaticSamplingTables) -> torch.Tensor:
         b, c, r, h, w = reduced.shape
-        out = torch.zeros(b, self.n_cones, r, dtype=reduced.dtype, device=reduced.device)
+        n = self.n_cones if tables.n_cones is None else tables.n_cones
+        out = torch.zeros(b, n, r, dtype=reduced.dtype, device=reduced.device)
         for k, (crow, col, val) in enumerate(tables.csr):
             idx = tables.cone_index[k]
             if idx.numel() == 0:

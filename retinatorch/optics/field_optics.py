@@ -41,7 +41,7 @@ import torch
 from torch import nn
 
 from .. import _checks
-from .wavefront_optics import WavefrontOptics
+from .wavefront_optics import WavefrontOptics, shared_pupil_grids
 from .zones import WEIGHTINGS, ZONE, merging_weights, zone_grid_deg
 
 __all__ = ["FieldOptics", "FieldOpticsDefaults"]
@@ -216,7 +216,8 @@ class FieldOptics(nn.Module):
         else:
             region = (w * pix, h * pix) if zone_region_deg is None else zone_region_deg
             centers = zone_grid_deg(zone_spacing_deg, region, center)
-        zones = [make(tuple(float(v) for v in c)) for c in centers]
+        with shared_pupil_grids():  # the zones differ only in their coefficients: one pupil grid for all
+            zones = [make(tuple(float(v) for v in c)) for c in centers]
         return cls(zones, centers, zone_spacing_deg=zone_spacing_deg, weighting=weighting, params=params)
 
     @classmethod

@@ -36,6 +36,7 @@ References:
 
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
 from dataclasses import dataclass
@@ -138,6 +139,42 @@ def padded_fft_size(n: int, k: int) -> int:
 
 
 _padded_size = padded_fft_size
+
+
+#: pupil grids shared while :func:`shared_pupil_grids` is active (None otherwise): key -> PupilSampling
+_SHARED_GRIDS: dict | None = None
+
+
+@contextlib.contextmanager
+def shared_pupil_grids():
+    """Within this block, optics built on the same pupil grid share one grid and Zernike basis (:func:`pupil_sampling`
+    of the same numbers), as the zones of a :class:`~retinatorch.optics.FieldOptics` do (they differ only in their
+    coefficients); the grids are dropped when the block ends. Not thread-safe: build field optics in one thread."""
+    global _SHARED_GRIDS
+    outer = _SHARED_GRIDS
+    _SHARED_GRIDS = {} if outer is None else outer
+    try:
+        yield
+    finally:
+        _SHARED_GRIDS = outer
+
+
+def _shared_pupil_sampling(key: tuple) -> PupilSampling:
+    """:func:`pupil_sampling` of a plan's grid key (shared within :func:`shared_pupil_grids`)."""
+    if _SHARED_GRIDS is not None and key in _SHARED_GRIDS:
+        return _SHARED_GRIDS[key]
+    n_coeff, n_fine, spacing, p, measured, wl = key
+    grid = pupil_sampling(
+        n_coeff,
+        wavelengths_nm=torch.tensor(wl, dtype=torch.float64),
+        num_samples=n_fine,
+        sample_spacing_arcmin=spacing,
+        measured_pupil_diameter_mm=measured,
+        pupil_diameter_mm=p,
+    )
+    if _SHARED_GRIDS is not None:
+        _SHARED_GRIDS[key] = grid
+    return grid
 
 
 def _is_smooth(n: int, primes=(2, 3, 5, 7)) -> bool:
@@ -610,18 +647,7 @@ class WavefrontOptics(DerivedStateMixin, nn.Module):
         key = self._plan().grid_key
         entry = self._pupil_grid
         if entry is None or entry[0] != key:
-            n_coeff, n_fine, spacing, p, measured, wl = key
-            entry = (
-                key,
-                pupil_sampling(
-                    n_coeff,
-                    wavelengths_nm=torch.tensor(wl, dtype=torch.float64),
-                    num_samples=n_fine,
-                    sample_spacing_arcmin=spacing,
-                    measured_pupil_diameter_mm=measured,
-                    pupil_diameter_mm=p,
-                ),
-            )
+            entry = (key, _shared_pupil_sampling(key))
             self._pupil_grid = entry
         ps, dev = entry[1], self.wavelengths_nm.device
         return self._derived.get(

@@ -42,7 +42,9 @@ layer's settings and the call's input; :attr:`PhotocurrentODE.backend_in_use` re
 ============  ===============================================================================================
 
 All backends give the same currents, each cone's its own whatever its batch-mates: ``"compile"`` to
-round-off, ``"native"`` to 1e-9 pA in float64 (tested, onsets included).
+round-off, ``"native"`` to 1e-9 pA in float64 (tested, onsets included). Off the CPU, ``"eager"`` and
+``"compile"`` read nothing back from the device inside their time loop while no step is redone (its checks are
+read once, at its end; see :mod:`retinatorch.photocurrent.solvers`, "Host syncs").
 
 ``compile=True`` (deprecated: use ``backend=``) keeps its old meaning: the kernel for CPU inference, otherwise
 ``torch.compile``, otherwise eager, each fallback with a warning. It combines with ``backend="auto"`` (the

@@ -27,6 +27,14 @@ of the step's Jacobian at the fixed point is 0.994 at 16 ms and 1.88 at 33 ms, p
 R*/s; issue #14). So :func:`exponential_integrate` takes an input step as :func:`internal_steps` equal internal
 steps of at most ``max_step_s`` (the layer's default 1 ms), the rate held over them.
 
+Host syncs (issue #18). On an accelerator, reading a tensor's value on the host (``bool``, ``item``, ``nonzero``)
+waits for every queued step. The torch loop runs blocks of 8 internal steps, each leaving on the device a flag for
+"some cone's PDE changed by more than ``max_pde_change`` (relative)", and (off the CPU) reads the flags once at the
+end. A flagged block (the onset of a bright step) is redone from its start step by step with per-cone substeps,
+which reads one small histogram of the substep counts per step, and the blocks after it are checked in rounds of
+1, 2, 4, ... blocks. A steady call thus waits on the device once, whatever its length; the results are those of
+checking every block as it ends, to the bit.
+
 References:
     Hochbruck & Ostermann (2010) Exponential integrators. Acta Numer. 19, 209, doi:10.1017/S0962492910000048.
 """
@@ -268,6 +276,7 @@ def exponential_integrate(
     native=None,
     check_rates: bool = False,
     max_step_s: float | None = None,
+    defer_checks: bool | None = None,
 ) -> torch.Tensor:
     """Integrate piecewise-constant rates from ``state0 (..., 5)``; returns currents shaped like ``rate``.
 
@@ -282,7 +291,12 @@ def exponential_integrate(
     result does not depend on the other cones (the kernel's rule). ``None`` disables the check. Pass rates
     with time as a leading axis of contiguous slices (as ``(B, T, N)`` with ``time_dim=1``) to avoid any
     transposition. ``chunk_fn`` (a compiled :func:`_chunk`) advances ``chunk_size`` internal steps per call; a
-    chunk whose PDE change exceeds the threshold for any cone is redone step by step. ``native`` (a
+    chunk whose PDE change exceeds the threshold for any cone is redone step by step (without ``chunk_fn``, blocks
+    of ``chunk_size`` steps are checked the same way). ``defer_checks``: read those checks on the host once, after
+    the last block, instead of after each block (:class:`_Loop`): while no step is redone the loop then never waits
+    on the device (one device->host transfer per call); the currents are the same either way, to the bit. None
+    (default): deferred except on the CPU, where reading a check costs no wait and deferring would only add the
+    speculative blocks run past the first redone one. ``native`` (a
     :class:`~retinatorch.photocurrent.native.ExponentialKernel`) runs the whole integration in C++ where it
     applies: no gradient needed, CPU, float32/float64 (see :mod:`retinatorch.photocurrent.native`).
     ``check_rates``: the rates have not been checked to be finite and non-negative; check them (inside the
@@ -306,15 +320,18 @@ def exponential_integrate(
     rate_t = rate_t.reshape(T, -1)
     if rate_t.numel() and rate_t.stride() != (rate_t.shape[1], 1):
         rate_t = rate_t.contiguous()
-    # preallocated time-major output written in place (autograd records slice copies)
-    out = torch.empty((T,) + u.shape, dtype=u.dtype, device=u.device)
     if T == 0:
-        return out.reshape((T,) + tuple(lead)).movedim(0, time_dim)
-    out[0] = -k_pa * u
+        return (
+            torch.empty((T,) + u.shape, dtype=u.dtype, device=u.device).reshape((T,) + tuple(lead)).movedim(0, time_dim)
+        )
     in_place = not (
         torch.is_grad_enabled()
         and (rate.requires_grad or state0.requires_grad or any(p.requires_grad for p in rhs.parameters()))
     )
+    # without autograd: a preallocated time-major output written in place; with it, pieces concatenated at the end
+    out = torch.empty((T,) + u.shape, dtype=u.dtype, device=u.device) if in_place else None
+    if in_place:
+        out[0] = -k_pa * u
     if native is not None and in_place and u.dtype == rate_t.dtype and native.supports(rate_t):
         m = 1 if max_pde_change is None else max(1, int(max_substeps))
         # by name: one dict per substep count 1 .. m of an internal step (no gradient here, so plain floats)
@@ -326,56 +343,209 @@ def exponential_integrate(
         return out.reshape((T,) + tuple(lead)).movedim(0, time_dim)
     if check_rates:
         _checks.check_finite_within(rate, "rate", 0.0)
-    state = (r, pde, ca, cs, g, u)
-    total, j = (T - 1) * n_int, 0  # internal steps; internal step j holds rate_t[j // n_int]
-    while j < total:
-        if chunk_fn is not None and j + chunk_size <= total:
-            if n_int == 1:
-                xs = rate_t[j : j + chunk_size]
-                target = out[j + 1 : j + 1 + chunk_size] if in_place else None
-            else:
-                xs = rate_t[torch.arange(j, j + chunk_size, device=rate_t.device) // n_int]
-                target = None
-            *new, currents, worst = chunk_fn(*state, xs, c, h_exp, n_exp, max_pde_change, target)
-            if max_pde_change is None or float(worst.detach().amax()) <= 0:
-                state = tuple(new)
-                if n_int == 1:
-                    if not in_place:
-                        out[j + 1 : j + 1 + chunk_size] = currents
-                else:  # the currents at the ends of input steps
-                    ends = [i for i in range(chunk_size) if (j + i + 1) % n_int == 0]
-                    if ends:
-                        out[(j + ends[0] + 1) // n_int : (j + ends[-1] + 1) // n_int + 1] = currents[ends]
-                j += chunk_size
-                continue
-            end = j + chunk_size  # redo this chunk one internal step at a time
-        else:
-            end = j + 1
-        while j < end:
-            state = _one_step(step, state, rate_t[j // n_int], consts, rhs, state0, h, max_pde_change, max_substeps)
-            j += 1
-            if j % n_int == 0:
-                out[j // n_int] = -k_pa * state[5]
+    loop = _Loop(
+        step=step,
+        chunk_fn=chunk_fn,
+        chunk_size=chunk_size,
+        rate_t=rate_t,
+        n_int=n_int,
+        consts=consts,
+        rhs=rhs,
+        like=state0,
+        h=h,
+        max_pde_change=max_pde_change,
+        max_substeps=max_substeps,
+        out=out if in_place else None,
+        k_pa=k_pa,
+        exponents=(h_exp, n_exp),
+    )
+    if defer_checks is None:  # on the CPU a check costs no wait, and deferring would only add speculative work
+        defer_checks = rate_t.device.type != "cpu"
+    pieces = loop.run((r, pde, ca, cs, g, u), defer_checks)
+    if not in_place:  # one concatenation (one autograd node, where a slice write per block would chain copies)
+        out = torch.cat([(-k_pa * u).unsqueeze(0)] + pieces).to(u.dtype)
     out = out.reshape((T,) + tuple(lead))
     return out.movedim(0, time_dim)
 
 
-def _one_step(step, start, x, consts, rhs, like, h, max_pde_change, max_substeps):
+class _Loop:
+    """The internal-step loop of :func:`exponential_integrate`'s torch paths, in blocks of ``chunk_size`` steps.
+
+    A block is one ``chunk_fn`` call (a full block with a ``chunk_fn``) or its steps through ``step_fn`` (the eager
+    path, and the last, shorter block). Each block is first run as if no cone needed a redone step (the steady case),
+    leaving on the device a 0-d flag saying whether one did: the chunk's ``worst`` excess above 0 anywhere, or a step's
+    relative PDE change above ``max_pde_change`` for any cone (the test :func:`_one_step` makes). A flagged block is
+    redone from its start one internal step at a time with :func:`_one_step`, which reproduces the unflagged steps
+    exactly and redoes the cones that need it, so the result is the same whether the flags are read as each block
+    ends or later. The flags of a round of blocks are read in one device->host transfer at the round's end; with
+    ``defer`` the first round is the whole call (the steady case: one transfer per call), else one block (one per
+    block, no speculative work). After a flagged block the rounds restart at one block and, with ``defer``, double
+    while they pass (onsets come in runs of a few blocks).
+
+    The price of deferring, paid only where a block is flagged: the blocks of its round run past it are discarded
+    (the first round: up to one pass over the call), and with autograd their graph is held until the round ends (up
+    to twice the memory of the call's graph). Without autograd the start of the first flagged block is kept by a
+    selection on the device per block (one stacked copy of the state), so memory does not grow with the call.
+    """
+
+    def __init__(
+        self,
+        *,
+        step,
+        chunk_fn,
+        chunk_size,
+        rate_t,
+        n_int,
+        consts,
+        rhs,
+        like,
+        h,
+        max_pde_change,
+        max_substeps,
+        out,
+        k_pa,
+        exponents,
+    ):
+        self.step, self.chunk_fn, self.chunk_size = step, chunk_fn, int(chunk_size)
+        self.rate_t, self.n_int, self.consts, self.c = rate_t, n_int, consts, consts[1]
+        self.rhs, self.like, self.h = rhs, like, h
+        self.max_pde_change, self.max_substeps = max_pde_change, max_substeps
+        self.out, self.k_pa = out, k_pa  # out: the preallocated output (no autograd), else None (pieces returned)
+        self.h_exp, self.n_exp = exponents  # the Hill exponents as floats (read once per call)
+        total = (rate_t.shape[0] - 1) * n_int  # internal steps; internal step j holds rate_t[j // n_int]
+        self.blocks = [(j, min(j + self.chunk_size, total)) for j in range(0, total, self.chunk_size)]
+        # the input step of each internal step, on the device (chunks of internal steps that cross input steps)
+        self.gather = torch.arange(total, device=rate_t.device) // n_int if chunk_fn is not None and n_int > 1 else None
+
+    def _row(self, j: int, u, pieces: list) -> None:
+        """The current after internal step ``j`` (0-based), where it ends an input step."""
+        if (j + 1) % self.n_int == 0:
+            if self.out is not None:
+                self.out[(j + 1) // self.n_int] = -self.k_pa * u
+            else:
+                pieces.append((-self.k_pa * u).unsqueeze(0))
+
+    def _speculate(self, state: tuple, j0: int, j1: int):
+        """Internal steps ``j0 .. j1 - 1`` unchecked: ``(state, flag, pieces)``, the flag a 0-d bool tensor left on
+        the device (None without a threshold), the currents written to ``out`` or returned as ``pieces``."""
+        pieces, mpc, n_int = [], self.max_pde_change, self.n_int
+        if self.chunk_fn is not None and j1 - j0 == self.chunk_size:
+            if n_int == 1:
+                xs = self.rate_t[j0:j1]
+                target = self.out[j0 + 1 : j1 + 1] if self.out is not None else None
+            else:
+                xs, target = self.rate_t[self.gather[j0:j1]], None
+            *state, currents, worst = self.chunk_fn(*state, xs, self.c, self.h_exp, self.n_exp, mpc, target)
+            # flagged unless every excess is <= 0 (a NaN excess flags, as the old host check `amax <= 0` did)
+            flag = None if mpc is None else (worst.detach() <= 0).all().logical_not()
+            if n_int == 1:
+                if self.out is None:
+                    pieces.append(currents)
+            else:  # the currents at the ends of input steps: every n_int-th, from the first that ends one
+                first = -(j0 + 1) % n_int
+                if first < j1 - j0:
+                    row = (j0 + first + 1) // n_int
+                    ends = currents[first::n_int]
+                    if self.out is not None:
+                        self.out[row : row + ends.shape[0]] = ends
+                    else:
+                        pieces.append(ends)
+            return tuple(state), flag, pieces
+        most = None  # each cone's largest relative PDE change over the block (fmax: NaN is no change, as in _one_step)
+        for j in range(j0, j1):
+            *state, change = self.step(*state, self.rate_t[j // n_int], self.c, self.h_exp, self.n_exp)
+            if mpc is not None:
+                change = change.detach()
+                most = change if most is None else torch.fmax(most, change)
+            self._row(j, state[5], pieces)
+        return tuple(state), None if mpc is None else (most > mpc).any(), pieces
+
+    def _redo(self, state: tuple, j0: int, j1: int, pieces: list) -> tuple:
+        """Internal steps ``j0 .. j1 - 1`` one at a time, each checked (:func:`_one_step`; the rare path: it reads
+        which cones need substeps, one device->host transfer per step)."""
+        for j in range(j0, j1):
+            state = _one_step(
+                self.step,
+                state,
+                self.rate_t[j // self.n_int],
+                self.consts,
+                self.rhs,
+                self.like,
+                self.h,
+                self.max_pde_change,
+                self.max_substeps,
+                (self.h_exp, self.n_exp),
+            )
+            self._row(j, state[5], pieces)
+        return state
+
+    def run(self, state: tuple, defer: bool) -> list:
+        """Every block from ``state``; returns the currents after the initial one (time-major pieces) where there is
+        no preallocated ``out``, else an empty list (``out`` filled)."""
+        accepted, blocks, keep_on_device = [], self.blocks, self.out is not None
+        b, window = 0, len(blocks) if defer else 1
+        while b < len(blocks):
+            stop = min(len(blocks), b + window)
+            if self.max_pde_change is None:  # nothing to check
+                for k in range(b, stop):
+                    state, _, pieces = self._speculate(state, *blocks[k])
+                    accepted += pieces
+                b = stop
+                continue
+            flags, pending, starts, kinds, seen, saved = [], [], [], [], None, None
+            for k in range(b, stop):
+                # the start of the first flagged block: with autograd a list (the graph keeps those states anyway),
+                # else one stacked copy selected on the device (memory independent of the number of blocks)
+                if not keep_on_device or stop - b == 1:
+                    starts.append(state)
+                else:
+                    now = torch.stack(state)
+                    saved = now if saved is None else torch.where(seen, saved, now)
+                    kinds.append(tuple(v.dtype for v in state))  # (stack promotes a state of mixed dtypes)
+                state, flag, pieces = self._speculate(state, *blocks[k])
+                flags.append(flag)
+                if not starts:
+                    seen = flag if seen is None else seen | flag
+                pending.append(pieces)
+            flagged = torch.stack(flags).tolist()  # the round's one device->host transfer
+            if True not in flagged:
+                accepted += [p for pieces in pending for p in pieces]
+                b, window = stop, 2 * window if defer else 1
+                continue
+            f = flagged.index(True)
+            accepted += [p for pieces in pending[:f] for p in pieces]
+            state = starts[f] if starts else tuple(v.to(d) for v, d in zip(saved.unbind(0), kinds[f]))
+            state = self._redo(state, *blocks[b + f], accepted)
+            b, window = b + f + 1, 1
+        return accepted
+
+
+def _one_step(step, start, x, consts, rhs, like, h, max_pde_change, max_substeps, exponents=None):
     """One internal step of length ``h``; a cone whose PDE activity changes by more than ``max_pde_change``
     (relative) has its step redone from ``start`` with ``m = min(max_substeps, ceil(change / max_pde_change))``
-    substeps, decided per cone (the kernel's rule), so no cone's result depends on another's."""
-    h_exp, n_exp = float(rhs.h), float(rhs.n)
+    substeps, decided per cone (the kernel's rule), so no cone's result depends on another's.
+
+    The rare path of the loop (:class:`_Loop`): it reads one small histogram of the cones' substep counts on the
+    host (one device->host transfer per step); the cones of each count are then the consecutive entries of a stable
+    sort by count (ascending indices, as ``nonzero(m == count)``). ``exponents``: the Hill exponents ``(h, n)`` as
+    floats (else read from ``rhs``).
+    """
+    h_exp, n_exp = exponents if exponents is not None else (float(rhs.h), float(rhs.n))
     *state, change = step(*start, x, consts[1], h_exp, n_exp)
     if max_pde_change is None:
         return tuple(state)
+    limit = max(1, int(max_substeps))
     over = change > max_pde_change
-    if not bool(over.any()):
+    m = torch.where(over, torch.ceil(change / max_pde_change).clamp(max=limit), 1.0).to(torch.int64)
+    hist = torch.zeros(limit + 1, dtype=torch.int64, device=m.device).scatter_add_(0, m, torch.ones_like(m))
+    hist = hist.tolist()  # the one device->host transfer
+    if not any(hist[2:]):
         return tuple(state)
-    m = torch.where(over, torch.ceil(change / max_pde_change).clamp(max=max_substeps), 1.0)
-    for count in sorted({int(v) for v in m[over].tolist()}):
-        if count <= 1:
+    order, first = torch.argsort(m, stable=True), 0
+    for count, number in enumerate(hist):
+        idx, first = order[first : first + number], first + number
+        if count <= 1 or not number:
             continue
-        idx = torch.nonzero(m == count).flatten()
         if count not in consts:
             consts[count] = _constants(rhs, like, h / count)
         sub = tuple(v.index_select(0, idx) for v in start)
@@ -398,10 +568,11 @@ class _Driven(torch.nn.Module):
 
     def forward(self, t: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         # the grid holds the exact step times; torchdiffeq nudges stage times by one ulp to the side of
-        # a jump (PREV at a step's end, NEXT at its start), which searchsorted honours
-        k = int(torch.searchsorted(self.grid.to(t.dtype), t.detach().reshape(1), right=True)[0]) - 1
-        k = min(max(k, 0), self.rate.shape[-1] - 1)
-        return self.rhs.derivatives(state, self.rate[..., k])
+        # a jump (PREV at a step's end, NEXT at its start), which searchsorted honours. The step is picked on the
+        # device (index_select), so an evaluation reads nothing back to the host
+        k = torch.searchsorted(self.grid.to(t.dtype), t.detach().reshape(1), right=True) - 1
+        k = k.clamp(min=0, max=self.rate.shape[-1] - 1)
+        return self.rhs.derivatives(state, self.rate.index_select(-1, k).squeeze(-1))
 
 
 def torchdiffeq_integrate(

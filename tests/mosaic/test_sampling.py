@@ -276,3 +276,32 @@ class TestPoissonBeyondInt64:
         mean = torch.rand(100, dtype=torch.float64) * 1e3
         expected = torch.poisson(mean, generator=torch.Generator().manual_seed(2))
         assert torch.equal(s.add_noise(mean, torch.Generator().manual_seed(2)), expected)
+
+
+class TestWindowSamplingTables:
+    """``window_sampling_tables``: a subset of the cones read from the crop of their pixels' bounding box
+    (the zoned front end's windows, issue #16 §3). Reference: the full tables on the whole image."""
+
+    def test_crop_equals_the_whole_image(self, mosaic):
+        s = sampler(mosaic, qe_rank_tolerance=1e-3)
+        full = s.static_sampling_tables(40, 50)
+        reduced = torch.rand(2, 3, full.rank, 40, 50, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        ref = s.excitations_from_reduced(reduced, tables=full)
+        # the cones left of x = 1.0 deg: a box narrower than the image
+        cones = torch.nonzero(s.positions_deg[:, 0] < 1.0).flatten()
+        win, (r0, r1, c0, c1) = rt.mosaic.sampling.window_sampling_tables(full, cones)
+        assert win.image_size == (r1 - r0, c1 - c0) and win.n_cones == cones.numel()
+        assert 0 <= c0 < c1 < 50 and r1 - r0 <= 40  # the right part of the image is not read
+        crop = reduced[..., r0:r1, c0:c1].contiguous()
+        # the same sums over the same pixels in another layout: round-off only
+        torch.testing.assert_close(s.excitations_from_reduced(crop, tables=win), ref[:, cones], rtol=1e-13, atol=0)
+
+    def test_empty_and_bad_input(self, mosaic):
+        s = sampler(mosaic)
+        full = s.static_sampling_tables(40, 50)
+        with pytest.raises(ValueError, match="cones"):
+            rt.mosaic.sampling.window_sampling_tables(full, torch.tensor([], dtype=torch.long))
+        with pytest.raises(ValueError, match="cones"):
+            rt.mosaic.sampling.window_sampling_tables(full, torch.tensor([s.n_cones]))
+        with pytest.raises(TypeError, match="cones"):
+            rt.mosaic.sampling.window_sampling_tables(full, torch.tensor([0.5]))
