@@ -148,6 +148,17 @@ def _image_spectrum(lin, padding: str, padded_size) -> tuple:
     return torch.fft.rfft2(nn.functional.pad(x, (0, wp - w, 0, hp - h))), mu
 
 
+def _primary_products(xf: torch.Tensor, otf: torch.Tensor) -> torch.Tensor:
+    """``Σ_p xf_p · otf_{o,p}``: image spectra ``(..., P, F1, F2)`` times kernel spectra ``(..., O, P, F1, F2)``
+    (leading dimensions broadcast) summed over the few primaries -> ``(..., O, F1, F2)``, as fused multiply-adds
+    in place (2.8x faster than out-of-place; an einsum was 11x slower)."""
+    xf = xf.unsqueeze(-4)  # (..., 1, P, F1, F2)
+    spec = xf[..., 0, :, :] * otf[..., 0, :, :]
+    for k in range(1, xf.shape[-3]):
+        spec.addcmul_(xf[..., k, :, :], otf[..., k, :, :])
+    return spec
+
+
 class LowRankTables(NamedTuple):
     """What :meth:`FrontEnd.lowrank_tables` returns for one image size and dtype.
 
@@ -1068,10 +1079,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         for slot, win in enumerate(batch.windows):
             i0, i1, j0, j1 = win.input_box
             stack[slot, :, :, : i1 - i0, : j1 - j0] = x[..., i0:i1, j0:j1]
-        xf = torch.fft.rfft2(stack)  # (G, B, P, F1, F2)
-        spec = xf[:, :, None, 0] * otf[:, None, :, 0]  # (G, B, 3R, F1, F2)
-        for kk in range(1, p):
-            spec.addcmul_(xf[:, :, None, kk], otf[:, None, :, kk])
+        spec = _primary_products(torch.fft.rfft2(stack), otf[:, None])  # (G, B, 3R, F1, F2)
         r = otf.shape[1] // 3
         y = torch.fft.irfft2(spec, s=(hp, wp)).reshape(g, b, 3, r, hp, wp)[..., :hw, :ww]
         dense = y.permute(0, 2, 4, 5, 1, 3).reshape(g * 3 * hw * ww, b * r)  # one copy: (zone, type, pixel) x (B·R)
@@ -1122,7 +1130,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             part = lin.new_zeros(s.n_cones, xi.shape[0])
             for batch in self._zone_batches(h, w, per_batch):
                 otf, sums, amb_otf, amb_sums = self._zone_kernel_spectra(batch, dtype, device)
-                _check_convolution_memory(
+                _check_convolution_memory(  # (a stand-in of the batch's stacked windows' shape, dtype and device)
                     x.new_empty(len(batch.windows) * xi.shape[0], p, 1, 1), 3 * r, batch.grid, "zoned low-rank path"
                 )
                 z = self._sample_zone_batch(batch, xi, otf, mui, sums)
@@ -1735,9 +1743,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             const = const + torch.einsum("bp,bop->bo", mu[..., 0, 0], sums.expand(b, -1, -1))
         if phase is not None:  # the shift commutes with the kernels: applied to the P image spectra, not 3R
             xf = xf * phase[:, None]
-        spec = xf[:, None, 0] * otf[:, :, 0]  # Σ_k over the few primaries: fused multiply-adds in place
-        for kk in range(1, p):  # (2.8x faster than out-of-place; an einsum was 11x slower)
-            spec.addcmul_(xf[:, None, kk], otf[:, :, kk])
+        spec = _primary_products(xf, otf)
         return torch.fft.irfft2(spec, s=(hp, wp))[..., :h, :w] + const[..., None, None]
 
     @staticmethod
