@@ -964,6 +964,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         """
         if not self.field_optics:
             raise ValueError("zone_windows needs field optics (a FieldOptics front end)")
+        h, w = _checks.check_size2((h, w), "(h, w)")
         full = self.sampler.static_sampling_tables(h, w)
         weights = self.merging_weights()
         kernel_px = tuple(self.optics.zone_optics(k).psf_size_px for k in range(self.n_zones))

@@ -173,8 +173,15 @@ def auto_zone_spacing(
     Raises:
         ValueError: bad spacings or criterion.
     """
+    if not callable(make_front_end):
+        raise TypeError(f"make_front_end must be a callable spacing -> FrontEnd, got {type(make_front_end).__name__}")
+    _checks.check_tensor(rgb, "rgb")
+    if rgb.ndim != 4 or rgb.shape[0] == 0:
+        raise ValueError(f"rgb must be (B, P, H, W) probe images with B >= 1, got shape {tuple(rgb.shape)}")
     crit = _checks.check_positive_scalar(criterion, "criterion")
     ref_s = _checks.check_positive_scalar(reference_spacing_deg, "reference_spacing_deg")
+    if isinstance(spacings_deg, (str, bytes)) or not hasattr(spacings_deg, "__iter__"):
+        raise TypeError(f"spacings_deg must be a sequence of spacings in degrees, got {spacings_deg!r}")
     cands = tuple(float(v) for v in spacings_deg)
     if not cands or any(not math.isfinite(v) or v <= ref_s for v in cands) or list(cands) != sorted(cands)[::-1]:
         raise ValueError(
@@ -187,7 +194,7 @@ def auto_zone_spacing(
     with torch.no_grad():
         for spacing in cands:
             fe = make_front_end(spacing)
-            z = float(shift_invariance_z(reference, fe, rgb).abs().max()) if rgb.shape[0] else 0.0
+            z = float(shift_invariance_z(reference, fe, rgb).abs().max())
             table.append((spacing, fe.n_zones, z))
             if z < crit:
                 return ZoneSpacingChoice(spacing, fe, tuple(table), ref_s, reference)

@@ -92,6 +92,15 @@ def test_state_is_never_stale(fe):
     torch.testing.assert_close(moved, fe.forward_spectral(rgb), rtol=1e-10, atol=0)
     with torch.no_grad():
         fe.optics.zone_centers_deg[0, 0] -= 0.2
+        fe.optics.zone_centers_deg[0, 0] = float("nan")  # a non-finite centre: a clear error, never NaN
+    with pytest.raises(ValueError, match="zone_centers_deg"):
+        fe(rgb)
+    with pytest.raises(ValueError, match="zone_centers_deg"):
+        fe.forward_spectral(rgb)
+    with torch.no_grad():
+        fe.optics.zone_centers_deg.copy_(twin.optics.zone_centers_deg)
+    with pytest.raises(ValueError, match=r"\(h, w\)"):
+        fe.zone_windows(16.0, 32)
 
 
 def test_human_builds_it_and_bad_input_is_clear():
@@ -131,6 +140,10 @@ def test_human_builds_it_and_bad_input_is_clear():
         raw.optics.zernike_um, rt.WavefrontOptics.polans_zernike(6, (5.0, 0.0), subtract_central_refraction=False)
     )
     assert not torch.allclose(raw.optics.zernike_um, single.optics.zernike_um)  # subject 6 is on ISETBio's list
+    with pytest.raises(ValueError, match="max_zones"):  # refused before millions of zones are built
+        rt.FrontEnd.human(subject=("polans", 6), zone_spacing_deg=1e-3, **kw)
+    with pytest.raises(ValueError, match="max_zones"):
+        rt.FrontEnd.human(subject=("polans", 6), zone_spacing_deg=0.8, zone_region_deg=(100, 100), **kw)
     with pytest.raises(ValueError, match="zone_region_deg needs zones"):
         rt.FrontEnd.human(subject=("polans", 6), zone_region_deg=(0.8, 0.4), **kw)
     with pytest.raises(ValueError, match="need a measured subject"):

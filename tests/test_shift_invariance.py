@@ -112,5 +112,11 @@ def test_auto_zone_spacing_picks_the_coarsest_within_the_criterion():
     assert tight.spacing_deg == 0.5 and tight.front_end is ref and tight.table[0][2] > 0
     with pytest.raises(ValueError, match="spacings_deg"):
         rt.auto_zone_spacing(make, rgb, spacings_deg=(1.0, 2.0), reference_spacing_deg=0.5)
+    with pytest.raises(TypeError, match="spacings_deg"):  # not a string's characters
+        rt.auto_zone_spacing(make, rgb, spacings_deg="421", reference_spacing_deg=0.5)
+    with pytest.raises(ValueError, match="B >= 1"):  # no probe image is no evidence
+        rt.auto_zone_spacing(make, rgb[:0], spacings_deg=(2.0,), reference_spacing_deg=0.5)
+    with pytest.raises(TypeError, match="make_front_end"):
+        rt.auto_zone_spacing(3, rgb, spacings_deg=(2.0,), reference_spacing_deg=0.5)
     with pytest.raises(ValueError, match="zone_spacing_deg"):
         rt.FrontEnd.human(zone_spacing_deg="dense", **kw)

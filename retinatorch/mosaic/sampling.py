@@ -344,6 +344,8 @@ def window_sampling_tables(tables: StaticSamplingTables, cones: torch.Tensor) ->
     h, w = tables.image_size
     device = tables.coefficients.device
     cones = cones.to(device=device, dtype=torch.int64)
+    if torch.unique(cones).numel() != cones.numel():
+        raise ValueError(f"cones must be distinct indices, got {cones.numel()} with repeats")
     local = torch.full((n,), -1, dtype=torch.int64, device=device)
     local[cones] = torch.arange(cones.numel(), device=device)  # each cone's position in the subset, or -1
     parts, pix_min, pix_max = [], [h, w], [-1, -1]

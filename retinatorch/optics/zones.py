@@ -145,6 +145,8 @@ def merging_weights(
             raise ValueError(f"{name} must have shape (n, 2), got {tuple(t.shape)}")
     if z.shape[0] == 0:
         raise ValueError("zone_centers_deg holds no zone")
+    _checks.check_finite(z, "zone_centers_deg")  # (a NaN centre would spread through every receptor's normalisation)
+    _checks.check_finite(p, "positions_deg")
     dtype = p.dtype if p.is_floating_point() else torch.float64
     p, z = p.to(dtype), z.to(dtype=dtype, device=p.device)
     d = torch.cdist(z, p).clamp(min=defaults.min_distance_deg)  # (K, N)

@@ -305,3 +305,5 @@ class TestWindowSamplingTables:
             rt.mosaic.sampling.window_sampling_tables(full, torch.tensor([s.n_cones]))
         with pytest.raises(TypeError, match="cones"):
             rt.mosaic.sampling.window_sampling_tables(full, torch.tensor([0.5]))
+        with pytest.raises(ValueError, match="distinct"):  # a repeat would silently lose a row
+            rt.mosaic.sampling.window_sampling_tables(full, torch.tensor([3, 3, 7]))
