@@ -884,14 +884,18 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             tables = self.lowrank_tables(rgb.shape[-2], rgb.shape[-1], rgb.dtype, rgb.device)
         return self._reduced_lowrank(rgb, tables)
 
-    def _reduced_lowrank(self, rgb: torch.Tensor, tables: LowRankTables) -> torch.Tensor:
-        """:meth:`reduced_images_lowrank` of checked images, with its tables (no look-up: traced as is)."""
+    def _check_linear_display(self) -> None:
+        """The low-rank paths (cones, zones, rods) need a display linear in its intensities."""
         if not self.display.is_linear:
             raise ValueError(
                 "the low-rank path needs a display linear in its intensities, but this one clips its "
                 "negative spectra (clip_negative=True): use fe.forward_spectral(rgb), or build the "
                 "display with clip_negative=False (and the optics/sampler with allow_negative_*=True)"
             )
+
+    def _reduced_lowrank(self, rgb: torch.Tensor, tables: LowRankTables) -> torch.Tensor:
+        """:meth:`reduced_images_lowrank` of checked images, with its tables (no look-up: traced as is)."""
+        self._check_linear_display()
         lin = self.display.linear_intensities(rgb)  # (B, P, H, W)
         scale = self.display.luminance_scale(lin)
         if tables.off_axis is not None:  # the per-pixel falloff multiplies the irradiance before the PSF (ISETBio)
@@ -1097,8 +1101,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         grid (one forward and one inverse FFT call, one sparse sampling): the same numbers as K passes over the whole
         image, since the windows hold every pixel whose light reaches the zone's cones."""
         s = self.sampler
-        if not self.display.is_linear:
-            self._reduced_lowrank(rgb, self.lowrank_tables(*rgb.shape[-2:], rgb.dtype, rgb.device, zone=0))  # raises
+        self._check_linear_display()
         h, w = rgb.shape[-2:]
         dtype, device = rgb.dtype, rgb.device
         full = s.static_sampling_tables(h, w)
@@ -1395,8 +1398,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         inverse FFTs (the cones' path does P and 3R), then one sparse product in :meth:`rod_excitations`."""
         s = self._no_rods()
         rgb = self._check_rgb(rgb)
-        if not self.display.is_linear:
-            raise ValueError("the low-rank path needs a display linear in its intensities: use forward_spectral")
+        self._check_linear_display()
         self._check_tables()
         lin = self.display.linear_intensities(rgb)
         scale = self.display.luminance_scale(lin)

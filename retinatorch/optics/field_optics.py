@@ -34,7 +34,6 @@ Example:
 
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass
 
@@ -217,20 +216,7 @@ class FieldOptics(nn.Module):
             centers = torch.tensor([center], dtype=torch.float64)
         else:
             region = (w * pix, h * pix) if zone_region_deg is None else zone_region_deg
-            spacing = _checks.check_positive_scalar(zone_spacing_deg, "zone_spacing_deg")
-            width, height = _checks.check_point2(region, "zone_region_deg")
-            limit = (params or DEFAULTS).max_zones
-            # the hexagonal grid's node count, bounded before the grid is built
-            count = (math.floor(abs(width) / spacing) + 1) * (
-                math.floor(abs(height) / (spacing * math.sqrt(3) / 2)) + 1
-            )
-            if count > limit:
-                raise ValueError(
-                    f"zone_spacing_deg={spacing:g} over a {width:g} x {height:g} deg region gives about {count} zones, "
-                    f"more than max_zones={limit} (each builds its own PSFs): use a larger spacing or a smaller "
-                    "zone_region_deg"
-                )
-            centers = zone_grid_deg(zone_spacing_deg, region, center)
+            centers = zone_grid_deg(zone_spacing_deg, region, center, max_zones=(params or DEFAULTS).max_zones)
         with shared_pupil_grids():  # the zones differ only in their coefficients: one pupil grid for all
             zones = [make(tuple(float(v) for v in c)) for c in centers]
         return cls(zones, centers, zone_spacing_deg=zone_spacing_deg, weighting=weighting, params=params)

@@ -73,20 +73,23 @@ class ZoneDefaults:
 ZONE = ZoneDefaults()
 
 
-def zone_grid_deg(zone_spacing_deg: float, region_size_deg, region_center_deg) -> torch.Tensor:
+def zone_grid_deg(
+    zone_spacing_deg: float, region_size_deg, region_center_deg, *, max_zones: int | None = None
+) -> torch.Tensor:
     """Zone centres ``(K, 2)`` (x, y) in degrees on ISETBio's hexagonal grid (module docstring), float64.
 
     Args:
         zone_spacing_deg: the grid spacing s, degrees, > 0.
         region_size_deg: ``(width, height)`` of the region the zones cover, degrees, each >= 0.
         region_center_deg: ``(x, y)`` of the region's centre, degrees.
+        max_zones: refuse a grid of more nodes than this, before listing them (None: no bound).
 
     Returns:
         ``(K, 2)``, sorted by distance from the fovea (ties in the grid's order).
 
     Raises:
         ValueError: a spacing that is not finite and > 0, a negative or non-finite size, a centre that is not two
-            finite numbers.
+            finite numbers, more than ``max_zones`` nodes.
     """
     s = _checks.check_positive_scalar(zone_spacing_deg, "zone_spacing_deg")
     width, height = _checks.check_point2(region_size_deg, "region_size_deg")
@@ -94,6 +97,14 @@ def zone_grid_deg(zone_spacing_deg: float, region_size_deg, region_center_deg) -
         raise ValueError(f"region_size_deg must be (width, height) >= 0, got {(width, height)}")
     cx, cy = _checks.check_point2(region_center_deg, "region_center_deg")
     dx, dy = s, s * math.sqrt(3) / 2
+    if max_zones is not None:  # the node count, bounded before the nodes are listed
+        count = (math.floor(width / dx) + 1) * (math.floor(height / dy) + 1)
+        if count > max_zones:
+            raise ValueError(
+                f"zone_spacing_deg={s:g} over a {width:g} x {height:g} deg region gives about {count} zones, more "
+                f"than max_zones={max_zones} (each builds its own PSFs): use a larger spacing or a smaller "
+                "zone_region_deg"
+            )
     cols, rows = math.ceil(width / dx) + 2, math.ceil(height / dy) + 2
     nodes = [
         (col * dx + (row % 2) * (dx / 2), row * dy)
