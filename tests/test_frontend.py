@@ -109,6 +109,9 @@ class TestLowRankPath:
         assert torch.isfinite(rgb.grad).all() and float(rgb.grad.abs().sum()) > 0
 
 
+SPARSE_WL = rt.wavelengths_nm(400, 700, 50)
+
+
 class TestExtremes:
     @pytest.mark.parametrize(
         "kw,rgb_value",
@@ -116,10 +119,12 @@ class TestExtremes:
             (dict(), 0.0),  # black
             (dict(display="LCD-Apple", mean_luminance_cd_m2=1e5), 1.0),  # white at 1e5 cd/m²
             (dict(pupil_diameter_mm=1.0, zernike_um=torch.zeros(15)), 0.5),
-            (dict(pupil_diameter_mm=7.5), 0.5),  # largest Thibos pupil
-            (dict(pupil_diameter_mm=8.0, zernike_um=torch.zeros(15)), 0.5),
-            (dict(defocus_diopters=10.0), 0.5),
-            (dict(defocus_diopters=-10.0), 0.5),
+            # the large blurs need PSF grids of ~1300² fine samples (5 GB of Zernike basis at 31 λ for the
+            # 7.5 mm pupil); what is extreme is the blur, not the wavelength count, so these run on 7 λ
+            (dict(pupil_diameter_mm=7.5, wavelengths_nm=SPARSE_WL), 0.5),  # largest Thibos pupil
+            (dict(pupil_diameter_mm=8.0, zernike_um=torch.zeros(15), wavelengths_nm=SPARSE_WL), 0.5),
+            (dict(defocus_diopters=10.0, wavelengths_nm=SPARSE_WL), 0.5),
+            (dict(defocus_diopters=-10.0, wavelengths_nm=SPARSE_WL), 0.5),
             (dict(mosaic_center_deg=(20.0, 0.0)), 0.5),
             (dict(mosaic_center_deg=(40.0, 0.0)), 0.5),
         ],

@@ -143,23 +143,18 @@ def pupil_sampling(
                 f"{float(wl.min()):g} nm: it must be <= λ/(2p) = {max_spacing:.4g} arcmin (else the OTF wraps)"
             )
     pos_index = torch.arange(n, dtype=torch.float64) - n // 2
-    lists, counts = [], []
+    # two passes: the pupil's samples per wavelength first, then the basis written once into its final tensor
+    # (for a 7.5 mm pupil the basis is several GB, so a per-wavelength copy would double the peak memory)
+    points = []
     for lam in wl.tolist():
         dx = lam * 1e-6 / dth / n  # mm per pupil sample
         x = (pos_index * dx)[None, :].expand(n, n)
         y = (-pos_index * dx)[:, None].expand(n, n)  # row 0 = +y
         rho = torch.sqrt(x**2 + y**2) / (p_meas / 2)
-        inside = (rho <= p / p_meas).flatten()
-        idx = torch.nonzero(inside).flatten()
-        r = rho.flatten()[idx]
+        idx = torch.nonzero((rho <= p / p_meas).flatten()).flatten()
         th = torch.atan2(y.flatten()[idx], x.flatten()[idx])
-        basis = (
-            torch.stack([zernike_osa(j, r, th) for j in range(n_coefficients)])
-            if n_coefficients
-            else torch.zeros(0, idx.numel(), dtype=torch.float64)
-        )
-        lists.append((idx, basis, (r * p_meas / 2) ** 2, dx))
-        counts.append(idx.numel())
+        points.append((idx, rho.flatten()[idx], th, dx))
+    counts = [t[0].numel() for t in points]
     if min(counts) < 4:
         raise ValueError(
             f"the pupil covers only {min(counts)} samples of the {n}x{n} grid: increase num_samples "
@@ -169,15 +164,17 @@ def pupil_sampling(
     L = wl.numel()
     index = torch.full((L, m), n * n, dtype=torch.long)
     valid = torch.zeros(L, m, dtype=torch.bool)
-    basis = torch.zeros(L, n_coefficients, m, dtype=torch.float64)
+    basis = torch.empty(L, n_coefficients, m, dtype=torch.float64)
     r2 = torch.zeros(L, m, dtype=torch.float64)
-    for i, (idx, b, rr, _) in enumerate(lists):
+    for i, (idx, r, th, _) in enumerate(points):
         k = idx.numel()
         index[i, :k] = idx
         valid[i, :k] = True
-        basis[i, :, :k] = b
-        r2[i, :k] = rr
-    dx = torch.tensor([t[3] for t in lists], dtype=torch.float64)
+        for j in range(n_coefficients):
+            basis[i, j, :k] = zernike_osa(j, r, th)
+        basis[i, :, k:] = 0.0
+        r2[i, :k] = (r * p_meas / 2) ** 2
+    dx = torch.tensor([t[3] for t in points], dtype=torch.float64)
     return PupilSampling(n, index, valid, basis, r2, dx, wl)
 
 
