@@ -527,8 +527,17 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         r = self.qe_rank
         if r == full.rank:
             return full
+        weights = None if full.type_weights is None else tuple(t[:, :r] for t in full.type_weights)
         return StaticSamplingTables(
-            full.csr, full.cone_index, full.coefficients[:, :r], full.scale, r, full.image_size, full.n_cones
+            full.csr,
+            full.cone_index,
+            full.coefficients[:, :r],
+            full.scale,
+            r,
+            full.image_size,
+            full.n_cones,
+            weights,
+            full.type_order,
         )
 
     def _kernel_sources(self, zone: int | None = None) -> tuple:
@@ -1371,28 +1380,35 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         tables = self.lowrank_tables(h, w, dtype, dev)
         otf, sums = self._kernel_spectra(dtype, dev, h + mr, w + mc, cache_name="moving_kernels")
         padded = self.optics.fft_shape((h + mr, w + mc))
-        lin = self.display.linear_intensities(rgb)
-        scale = self.display.luminance_scale(lin)
         const = self.ambient_term(dtype).to(dev).reshape(1, -1)
-        if tables.off_axis is not None:  # the falloff before the PSF, and the ambient as the image R, both shifted
+        amb = None
+        if tables.off_axis is not None:  # the falloff before the PSF; the ambient is the image R, shifted with the rest
             amb_otf, amb_sums = self._ambient_kernel_spectra(dtype, dev, h + mr, w + mc)
-            lin = torch.cat([lin * tables.off_axis, tables.off_axis.expand(b, 1, h, w)], dim=1)
-            otf, sums, const = torch.cat([otf, amb_otf], 1), torch.cat([sums, amb_sums], 1), torch.zeros_like(const)
+            amb_xf, amb_mu = _image_spectrum(tables.off_axis.expand(1, 1, h, w), self.optics.padding, padded)
+            if amb_mu is not None:  # (the same for every frame: its mean enters through the kernels' sums)
+                const = amb_mu.reshape(1, 1) * amb_sums.reshape(1, -1)
+            else:
+                const = torch.zeros_like(const)
+            amb = (amb_xf[:, 0], amb_otf[:, 0])  # (1, F1, F2), (3R, F1, F2)
         if b == 0:
-            return lin.new_zeros(0, self.sampler.n_cones) + lin.sum()
-        _check_convolution_memory(lin, otf.shape[0], padded, "moving-eye low-rank path")
+            return rgb.new_zeros(0, self.sampler.n_cones) + rgb.sum()
+        _check_convolution_memory(rgb, otf.shape[0], padded, "moving-eye low-rank path")
         if interpolation == "auto":
             interpolation = self.eye_interpolation_for()
         r = tables.sampling.rank
         n = _images_per_chunk(rgb, otf.shape[0], padded)
         out = []
         for i in range(0, b, n):  # in chunks on the CPU (as the static path): the same grid and tables for each
+            lin = self.display.linear_intensities(rgb[i : i + n])  # (per chunk: the decode then works in cache)
+            scale = self.display.luminance_scale(lin)
+            if tables.off_axis is not None:
+                lin = lin * tables.off_axis
             phase = shift_phase(padded, shift_r[i : i + n], shift_c[i : i + n], interpolation=interpolation)
             y = self._convolve_kernels(
-                lin[i : i + n], otf[None], sums[None], const, self.optics.padding, padded, phase=phase
+                lin, otf[None], sums[None], const, self.optics.padding, padded, phase=phase, extra=amb
             )
             if scale is not None:
-                y = y * scale[i : i + n].reshape(-1, 1, 1, 1)
+                y = y * scale.reshape(-1, 1, 1, 1)
             reduced = y.reshape(y.shape[0], 3, r, h, w)
             out.append(self.sampler.excitations_from_reduced(reduced, tables=tables.sampling))
         return out[0] if len(out) == 1 else torch.cat(out)
@@ -1906,7 +1922,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         return y.reshape(n, c, r, h, w)
 
     @staticmethod
-    def _convolve_kernels(lin, otf, sums, const, padding: str, padded_size, phase=None) -> torch.Tensor:
+    def _convolve_kernels(lin, otf, sums, const, padding: str, padded_size, phase=None, extra=None) -> torch.Tensor:
         """``Σ_p lin_p ⊛ K_{o,p} + A_o`` ``(B, 3R, H, W)``: the low-rank path's convolution, for kernels shared by
         the batch (leading dimension 1) or one set per image (B).
 
@@ -1919,6 +1935,9 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             padded_size: ``(Hp, Wp)``.
             phase: ``(B, F1, F2)`` per-image phase ramps (:func:`~retinatorch.optics.shift.shift_phase`) that shift
                 each image's result, or None.
+            extra: ``(spectrum (1, F1, F2), kernels (3R, F1, F2))``: one more input plane shared by the batch,
+                already transformed (mean removed: its mean belongs in ``const``), with its kernel spectra; shifted
+                with the images. None: none.
         """
         b, p, h, w = lin.shape
         hp, wp = padded_size
@@ -1928,6 +1947,9 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         if phase is not None:  # the shift commutes with the kernels: applied to the P image spectra, not 3R
             xf = xf * phase[:, None]
         spec = _primary_products(xf, otf)
+        if extra is not None:
+            ex = extra[0] * phase if phase is not None else extra[0]  # (B or 1, F1, F2)
+            spec = spec.addcmul_(ex[:, None], extra[1])
         return irfft2_cropped(spec, (hp, wp), (h, w), constant=const)
 
     @staticmethod

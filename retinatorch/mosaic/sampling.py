@@ -289,6 +289,27 @@ def _span_basis(blocks: list, tol: float):
     return vectors.transpose(1, 2), rank
 
 
+def _type_order(cone_index: tuple, n: int) -> torch.Tensor | None:
+    """``(N,)`` each cone's row in ``cat(cone_index)`` (None when some cone has no type)."""
+    where = torch.cat(cone_index)
+    if where.numel() != n:
+        return None
+    order = torch.empty_like(where)
+    order[where] = torch.arange(n, device=where.device)
+    return order
+
+
+def _pixel_major(images: torch.Tensor) -> torch.Tensor:
+    """``(B, R, H, W)`` -> ``(H·W, B·R)`` contiguous, the dense operand of the sampling product (the same numbers
+    as ``reshape(B·R, H·W).T``). How the transpose is copied matters on the CPU (256² planes, 2 threads): a few
+    planes are fastest stacked as columns (0.27 ms for 6, against 0.68 ms for the 2-D transpose and 1.0 ms for a
+    4-D permutation of a strided slice); many, as a 3-D permutation (0.8 ms for 24, against 1.8 ms)."""
+    b, r, h, w = images.shape
+    if b * r <= 8:
+        return torch.stack([images[i, j].reshape(h * w) for i in range(b) for j in range(r)], dim=1)
+    return images.reshape(b * r, h, w).permute(1, 2, 0).contiguous().view(h * w, b * r)
+
+
 class StaticSamplingTables(NamedTuple):
     """What :meth:`ConeMosaicSampling.static_sampling_tables` returns for one image size.
 
@@ -301,6 +322,10 @@ class StaticSamplingTables(NamedTuple):
         image_size: ``(H, W)``.
         n_cones: the number of cones the tables give (None: all the sampler's N; a subset's size for
             :func:`window_sampling_tables`, whose ``cone_index`` then index that subset).
+        type_weights: per cone type, ``(N_c, R)`` its cones' ``coefficients × scale`` in ``cone_index`` order
+            (float64), or None (then formed from ``coefficients`` and ``scale`` on each call).
+        type_order: ``(N,)`` each cone's row among the types' rows stacked in type order (the inverse of
+            ``cat(cone_index)`` when every cone has a type), or None (then formed on each call).
     """
 
     csr: tuple
@@ -310,6 +335,8 @@ class StaticSamplingTables(NamedTuple):
     rank: int
     image_size: tuple
     n_cones: int | None = None
+    type_weights: tuple | None = None
+    type_order: torch.Tensor | None = None
 
 
 def window_sampling_tables(tables: StaticSamplingTables, cones: torch.Tensor) -> tuple:
@@ -992,9 +1019,15 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
         triplets = self._csr(h, w)
         index = tuple(self._type_index(c) for c in range(3))
         coeff, _, rank, _ = self._qe_factors()
-        return StaticSamplingTables(
-            tuple(triplets), index, coeff, self.integration_time_s * self.aperture_area_m2, rank, (h, w)
+        scale = self.integration_time_s * self.aperture_area_m2
+        weights = self._derived.get(
+            "type_weights",
+            (coeff, self.aperture_diameter_um, self.cone_types),
+            lambda: tuple((coeff * scale[:, None])[i] for i in index),
+            key=(self.integration_time_s,),
         )
+        order = self._derived.get("type_order", (self.cone_types,), lambda: _type_order(index, self.n_cones))
+        return StaticSamplingTables(tuple(triplets), index, coeff, scale, rank, (h, w), None, weights, order)
 
     def _sample_static(self, reduced: torch.Tensor, tables: StaticSamplingTables) -> torch.Tensor:
         b, c, r, h, w = reduced.shape
@@ -1004,7 +1037,7 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
             idx = tables.cone_index[k]
             if idx.numel() == 0:
                 continue
-            dense = reduced[:, k].reshape(b * r, h * w).T  # (HW, B·R): this type's images only
+            dense = _pixel_major(reduced[:, k])  # (HW, B·R): this type's images only
             parts.append(csr_matmul(crow, col, val, dense, idx.numel()))  # (N_c, B·R)
             where.append(idx)
         if not parts:
@@ -1018,6 +1051,41 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
         else:
             z = z.new_zeros(n, b * r).index_copy(0, where, z)
         return z.reshape(n, b, r).permute(1, 0, 2)  # (B, N, R)
+
+    def _excitations_static(self, reduced: torch.Tensor, tables: StaticSamplingTables) -> torch.Tensor:
+        """``(B, N)`` excitations of static reduced images with the tables' own coefficients: as
+        :meth:`_sample_static` then the coefficients, but each type's ``(N_c, B, R)`` samples are combined with its
+        cones' coefficients times the scale (``tables.type_weights``) as R fused multiply-adds on contiguous rows,
+        before the cones are put in order (so the reorder moves ``(N, B)``, not ``(N, B·R)``)."""
+        b, c, r, h, w = reduced.shape
+        n = self.n_cones if tables.n_cones is None else tables.n_cones
+        dev, dt = reduced.device, reduced.dtype
+        weights = tables.type_weights
+        if weights is None:
+            scale = torch.as_tensor(tables.scale, dtype=tables.coefficients.dtype, device=tables.coefficients.device)
+            full = tables.coefficients * (scale.reshape(-1, 1) if scale.ndim else scale)
+            weights = tuple(full[i] for i in tables.cone_index)
+        parts = []
+        for k, (crow, col, val) in enumerate(tables.csr):
+            m = tables.cone_index[k].numel()
+            if m == 0:
+                continue
+            z = csr_matmul(crow, col, val, _pixel_major(reduced[:, k]), m).view(m, b, r)  # (N_c, B, R)
+            wk = weights[k][:, :r].to(device=dev, dtype=dt)  # (N_c, R)
+            e = z[..., 0] * wk[:, :1]
+            for j in range(1, r):
+                e = e.addcmul(z[..., j], wk[:, j : j + 1])
+            parts.append(e)  # (N_c, B)
+        if not parts:
+            return reduced.new_zeros(b, n)
+        e = torch.cat(parts)  # (sum N_c, B) in type order
+        order = tables.type_order
+        if order is None and sum(i.numel() for i in tables.cone_index) == n:
+            order = _type_order(tables.cone_index, n)
+        if order is not None:  # every cone has a type: one gather into cone order, transposed on the way
+            return e.T[:, order.to(dev)]
+        where = torch.cat(tables.cone_index).to(dev)
+        return e.new_zeros(n, b).index_copy(0, where, e).T.contiguous()
 
     def _sample_moving(self, reduced: torch.Tensor, eye_deg: torch.Tensor) -> torch.Tensor:
         b, c, r, h, w = reduced.shape
@@ -1103,6 +1171,8 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
             )
         video = frames is not None
         b, t = frames if video else (reduced.shape[0], 1)
+        if eye_positions_deg is None and coefficients is None:
+            return self._excitations_static(reduced, tables)
         if eye_positions_deg is None:
             z = self._sample_static(reduced, tables)
         else:
