@@ -266,7 +266,9 @@ class QERankChoice(NamedTuple):
     with :math:`s_n` the integration time times the aperture area. In Poisson standard deviations at the mosaic's
     mean excitation of that field, :math:`\bar E_c = \operatorname{mean}_{n \in c} s_n \sum_\lambda q_n W
     \Delta\lambda`, type :math:`c` needs the smallest :math:`R_c` with :math:`\max_{n\in c} \beta_n(R_c) /
-    \sqrt{\bar E_c} \le z`, and the path uses :math:`R = \max_c R_c`.
+    \sqrt{\bar E_c} \le z`. Each type's cones use their own :math:`R_c` terms (the coefficients beyond are
+    zero), in tensors of :math:`R = \max_c R_c` ranks; the static path computes only the :math:`\sum_c R_c`
+    reduced images the types use (one inverse FFT each).
 
     The reference field :math:`W` is the uniform full white of the display (every primary at 1, plus its ambient),
     through the optics' lens and irradiance factor; with mean-luminance scaling, that white scaled to the target
@@ -274,13 +276,16 @@ class QERankChoice(NamedTuple):
     lowers the irradiance, so the bound holds with it.
 
     Attributes:
-        rank: R, the rank the low-rank path uses (at most ``full_rank``).
+        rank: R, the largest rank a type uses (at most ``full_rank``): the rank of the reduced images.
         type_ranks: ``(R_L, R_M, R_S)`` each type's own need (0 for a type absent from the mosaic).
-        bound_sd: ``(3,)`` each type's bound :math:`\max_n \beta_n(R)/\sqrt{\bar E_c}` at ``rank`` (Poisson SDs).
+        bound_sd: ``(3,)`` each type's bound :math:`\max_n \beta_n/\sqrt{\bar E_c}` at the rank it uses
+            (``used_ranks``; Poisson SDs).
         bounds_sd: ``(3, full_rank)`` the bound at every rank 1..full_rank, for the error/speed trade.
         budget_sd: the budget z (Poisson SDs), or None (the sampler's full rank).
         mean_excitation: ``(3,)`` :math:`\bar E_c`, R* per integration time.
         full_rank: the sampler's own rank (its ``qe_rank_tolerance``).
+        used_ranks: ``(3,)`` the rank each type's cones use: ``type_ranks``, or ``full_rank`` for every type with
+            learnable pigments (0 for a type absent from the mosaic).
     """
 
     rank: int
@@ -290,6 +295,7 @@ class QERankChoice(NamedTuple):
     budget_sd: float | None
     mean_excitation: tuple
     full_rank: int
+    used_ranks: tuple = (0, 0, 0)
 
 
 class ReceptorResponses(NamedTuple):
@@ -494,14 +500,17 @@ class FrontEnd(DerivedStateMixin, nn.Module):
                     need[c] = int(ok[0]) + 1 if budget and ok.numel() else full
                 learnable = any(p.requires_grad for p in s.parameters())
                 rank = full if learnable else max(max(need), 1)
+                present = [bool((s.cone_types == c).any()) for c in range(3)]
+                used = tuple((full if learnable else need[c]) if present[c] else 0 for c in range(3))
                 return QERankChoice(
                     rank,
                     tuple(need),
-                    tuple(float(b) for b in bounds[:, rank - 1]),
+                    tuple(float(bounds[c, used[c] - 1]) if used[c] else 0.0 for c in range(3)),
                     tuple(tuple(float(x) for x in row) for row in bounds),
                     budget,
                     tuple(float(m) for m in means),
                     full,
+                    used,
                 )
 
         return self._derived.get(
@@ -521,23 +530,30 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         """``(3, R, L)`` the sampler's basis truncated to :attr:`qe_rank` (its leading, orthonormal rows)."""
         return self.sampler.qe_basis[:, : self.qe_rank]
 
-    def _sampling_tables(self, h: int, w: int) -> StaticSamplingTables:
-        """The sampler's static tables with their coefficients truncated to :attr:`qe_rank`."""
-        full = self.sampler.static_sampling_tables(h, w)
-        r = self.qe_rank
-        if r == full.rank:
+    def _sampling_tables(self, h: int, w: int, dtype: torch.dtype | None = None) -> StaticSamplingTables:
+        """The sampler's static tables (its values in ``dtype``) with their coefficients truncated to
+        :attr:`qe_rank`, and each type's beyond the rank it uses (``qe_rank_choice.used_ranks``) set to zero."""
+        full = self.sampler.static_sampling_tables(h, w, dtype)
+        choice = self.qe_rank_choice
+        r, used = choice.rank, choice.used_ranks
+        if r == full.rank and all(u in (0, r) for u in used):
             return full
-        weights = None if full.type_weights is None else tuple(t[:, :r] for t in full.type_weights)
+        s = self.sampler
+
+        def build():
+            coeff = full.coefficients[:, :r].clone()
+            weights = None if full.type_weights is None else tuple(t[:, :r].clone() for t in full.type_weights)
+            for c in range(3):
+                if used[c] < r:
+                    coeff[s.cone_types == c, used[c] :] = 0.0
+                    if weights is not None:
+                        weights[c][:, used[c] :] = 0.0
+            return coeff, weights
+
+        sources = (full.coefficients, s.cone_types, *(full.type_weights or ()))
+        coeff, weights = self._derived.get("truncated_coefficients", sources, build, key=(r, used))
         return StaticSamplingTables(
-            full.csr,
-            full.cone_index,
-            full.coefficients[:, :r],
-            full.scale,
-            r,
-            full.image_size,
-            full.n_cones,
-            weights,
-            full.type_order,
+            full.csr, full.cone_index, coeff, full.scale, r, full.image_size, full.n_cones, weights, full.type_order
         )
 
     def _kernel_sources(self, zone: int | None = None) -> tuple:
@@ -1014,7 +1030,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             off_axis = o.off_axis_factor((h, w), dtype, device)
             ambient = self._ambient_image(off_axis, dtype, device, h, w, zone=zone)
             const = torch.zeros_like(const)
-        return LowRankTables(otf, sums, const, self._sampling_tables(h, w), padded, off_axis, ambient)
+        return LowRankTables(otf, sums, const, self._sampling_tables(h, w, dtype), padded, off_axis, ambient)
 
     def _ambient_image(self, off_axis: torch.Tensor, dtype, device, h: int, w: int, zone=None) -> torch.Tensor:
         r"""``(1, 3R, H, W)``: the ambient light's reduced images when the off-axis factor ``R`` (``(H, W)``) makes
@@ -1065,6 +1081,54 @@ class FrontEnd(DerivedStateMixin, nn.Module):
                 "negative spectra (clip_negative=True): use fe.forward_spectral(rgb), or build the "
                 "display with clip_negative=False (and the optics/sampler with allow_negative_*=True)"
             )
+
+    def _plane_kernels(self, tables: LowRankTables):
+        """The static path's kernels of the reduced images the types use (``qe_rank_choice.used_ranks``):
+        ``(index into the 3R, otf, sums, ambient image)``, or None when every type uses all R (kept until the
+        tables change)."""
+        used, r = self.qe_rank_choice.used_ranks, tables.sampling.rank
+        sel = [c * r + j for c in range(3) for j in range(used[c])]
+        if len(sel) == 3 * r:
+            return None
+
+        def build():
+            idx = torch.tensor(sel, device=tables.otf.device)
+            amb = None if tables.ambient_image is None else tables.ambient_image[:, idx].contiguous()
+            return idx, tables.otf[idx].contiguous(), tables.sums[idx].contiguous(), amb
+
+        return self._derived.get("plane_kernels", (tables.otf, tables.sums, tables.ambient_image), build, key=used)
+
+    def _plane_excitations(self, rgb: torch.Tensor, tables: LowRankTables, planes) -> torch.Tensor:
+        """The static path's ``(B, N)`` from only the reduced images the types use ``(B, sum R_c, H, W)``
+        (:meth:`_plane_kernels`; :meth:`_reduced_lowrank` computes all 3R). The sampling is linear, so the ambient
+        image's excitations are added after it (computed once, kept with the tables), and the luminance scale
+        multiplies the excitations rather than the images."""
+        idx, otf, sums, amb = planes
+        used, s = self.qe_rank_choice.used_ranks, self.sampler
+        lin = self.display.linear_intensities(rgb)
+        scale = self.display.luminance_scale(lin)
+        if tables.off_axis is not None:
+            lin = lin * tables.off_axis
+        b, _, h, w = lin.shape
+        if b == 0:
+            return (
+                lin.new_zeros(b, s.n_cones if tables.sampling.n_cones is None else tables.sampling.n_cones) + lin.sum()
+            )
+        _check_convolution_memory(lin, idx.numel(), tables.padded_size, "low-rank path")
+        y = self._convolve_kernels(
+            lin, otf[None], sums[None], tables.const[:, idx], self.optics.padding, tables.padded_size
+        )
+        e = s.excitations_from_planes(y, used, tables=tables.sampling)
+        if amb is not None:
+            e = e + self._derived.get(
+                "plane_ambient_excitations",
+                (amb, *(tables.sampling.type_weights or ()), *(v for _, _, v in tables.sampling.csr)),
+                lambda: s.excitations_from_planes(amb, used, tables=tables.sampling),
+                key=used,
+            )
+        if scale is not None:
+            e = e * scale.reshape(-1, 1)
+        return e
 
     def _reduced_lowrank(self, rgb: torch.Tensor, tables: LowRankTables) -> torch.Tensor:
         """:meth:`reduced_images_lowrank` of checked images, with its tables (no look-up: traced as is)."""
@@ -1124,15 +1188,20 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             return self._moving_excitations(rgb, eye_positions_deg, eye_interpolation)
         if not self.field_optics or self.n_zones == 1:  # one zone's weights are all 1: the plain path
             tables = self.lowrank_tables(h, w, rgb.dtype, rgb.device, zone=0 if self.field_optics else None)
-            n = _images_per_chunk(rgb, tables.otf.shape[0], tables.padded_size)
+            planes = self._plane_kernels(tables)
+
+            def chunk(x):  # the reduced images each type uses only (one inverse FFT each), when that is fewer
+                if planes is None:
+                    return s.excitations_from_reduced(self._reduced_lowrank(x, tables), tables=tables.sampling)
+                self._check_linear_display()
+                return self._plane_excitations(x, tables, planes)
+
+            n_kernels = tables.otf.shape[0] if planes is None else planes[0].numel()
+            n = _images_per_chunk(rgb, n_kernels, tables.padded_size)
             if n >= rgb.shape[0]:
-                return s.excitations_from_reduced(self._reduced_lowrank(rgb, tables), tables=tables.sampling)
-            return torch.cat(  # (the rows of a batch are independent: the same numbers, image by image)
-                [
-                    s.excitations_from_reduced(self._reduced_lowrank(rgb[i : i + n], tables), tables=tables.sampling)
-                    for i in range(0, rgb.shape[0], n)
-                ]
-            )
+                return chunk(rgb)
+            # (the rows of a batch are independent: the same numbers, image by image)
+            return torch.cat([chunk(rgb[i : i + n]) for i in range(0, rgb.shape[0], n)])
         return self._zoned_excitations(rgb)
 
     @torch.compiler.disable

@@ -53,11 +53,13 @@ def _images():
 
 
 def _bound_per_cone(fe):
-    """β_n(R) of QERankChoice's docstring from the public tables (R = fe.qe_rank)."""
+    """β_n(R_c) of QERankChoice's docstring from the public tables (R_c: the rank cone n's type uses)."""
     s, d, o = fe.sampler, fe.display, fe.optics
     q = s.quantal_efficiency
     r = fe.qe_rank
-    approx = torch.einsum("nr,nrl->nl", s.qe_coefficients[:, :r], s.qe_basis[s.cone_types, :r])
+    used = torch.tensor(fe.qe_rank_choice.used_ranks)[s.cone_types]  # (N,)
+    coeff = s.qe_coefficients[:, :r] * (torch.arange(r)[None] < used[:, None])  # each type's first R_c terms
+    approx = torch.einsum("nr,nrl->nl", coeff, s.qe_basis[s.cone_types, :r])
     white = (d.spd_quanta.sum(0) + d.ambient_quanta) * o.lens_transmittance() * o.irradiance_factor()
     return s.integration_time_s * s.aperture_area_m2 * ((q - approx).abs() * white * s.delta_nm).sum(-1)
 
@@ -95,7 +97,8 @@ class TestBound:
         bounds = torch.tensor(choice.bounds_sd, dtype=torch.float64)  # (3, full rank)
         ok = (bounds <= 0.1).all(0)
         assert choice.rank == int(ok.nonzero()[0]) + 1
-        assert choice.bound_sd == tuple(float(b) for b in bounds[:, choice.rank - 1])
+        assert choice.used_ranks == choice.type_ranks  # (every type has cones; the pigments are fixed)
+        assert choice.bound_sd == tuple(float(bounds[c, choice.used_ranks[c] - 1]) for c in range(3))
         assert exact.qe_rank_choice.rank == choice.full_rank  # budget 0: the full rank
         assert _twin(fe, 1e9).qe_rank == 1
 
@@ -108,6 +111,89 @@ class TestBound:
     def test_learnable_pigments_keep_the_full_rank(self):
         fe = _front_end(0.1, observer=rt.Observer(learnable=("macular_peak_density",)))
         assert fe.qe_rank == fe.sampler.qe_rank
+        assert fe.qe_rank_choice.used_ranks == (fe.sampler.qe_rank,) * 3
+
+
+@pytest.fixture(scope="module")
+def wide():
+    """A 4 deg field, whose L and M cones need rank 3 and the S cones rank 2 at the default budget (the
+    benchmark's field): the types then use different ranks."""
+    fe = rt.FrontEnd.human(image_size=64, field_of_view_deg=4.0)
+    assert fe.qe_rank_choice.type_ranks == (3, 3, 2)
+    return fe
+
+
+class TestPerTypeRanks:
+    """Each type's cones use their own rank (issue #18 §1): the S cones' third coefficient is zero, and the static
+    path computes the 8 reduced images the types use instead of 9 (``ConeMosaicSampling.excitations_from_planes``)."""
+
+    def test_each_cone_within_the_bound_of_its_types_rank(self, wide):
+        exact = _twin(wide, 0.0)
+        assert wide.qe_rank_choice.used_ranks == (3, 3, 2)
+        g = torch.Generator().manual_seed(7)
+        rgb = torch.cat(
+            [
+                torch.eye(3, dtype=torch.float64)[:, :, None, None].expand(3, 3, 64, 64),
+                rt.scene.dead_leaves(64, batch_size=2, generator=g).double(),
+            ]
+        )
+        err = (wide(rgb) - exact(rgb)).abs()
+        bound = _bound_per_cone(wide)
+        assert bool((err <= bound * (1 + 1e-9) + 1e-12).all())
+        s_cones = wide.sampler.cone_types == 2
+        # the S cones really use rank 2: their error exceeds what rank 3 would allow somewhere (so this checks it)
+        rank3 = _bound_per_cone(rt.FrontEnd(wide.display, wide.optics, wide.sampler, qe_error_budget_sd=0.012))
+        assert float((err[:, s_cones] / rank3[s_cones]).max()) > 1.0
+        z = float((err[:, s_cones].amax(0) / torch.tensor(wide.qe_rank_choice.mean_excitation[2]).sqrt()).max())
+        assert z <= wide.qe_rank_choice.bound_sd[2] <= 0.1
+
+    def test_static_path_equals_the_reduced_images_composition(self, wide):
+        # the plane path (8 images) against the public composition of all 9 reduced images and the sampling
+        # tables, whose S coefficients beyond rank 2 are zero: the same sums, float64 round-off
+        rgb = rt.scene.dead_leaves(64, batch_size=3, generator=torch.Generator().manual_seed(8)).double()
+        t = wide.lowrank_tables(64, 64, torch.float64, "cpu")
+        s_rows = t.sampling.coefficients[wide.sampler.cone_types == 2]
+        assert bool((s_rows[:, 2:] == 0).all()) and bool((s_rows[:, :2] != 0).any())
+        ref = wide.sampler.excitations_from_reduced(wide.reduced_images_lowrank(rgb, tables=t), tables=t.sampling)
+        torch.testing.assert_close(wide.mean_excitations(rgb), ref, rtol=1e-11, atol=0)
+        still = wide.mean_excitations(rgb, eye_positions_deg=torch.zeros(3, 2, dtype=torch.float64))
+        torch.testing.assert_close(still, ref, rtol=1e-9, atol=0)  # the moving path: the same truncation
+
+    def test_float32_and_gradients(self, wide):
+        rgb = rt.scene.dead_leaves(64, batch_size=2, generator=torch.Generator().manual_seed(9)).double()
+        a = wide(rgb)
+        b = copy.deepcopy(wide).float()(rgb.float())
+        torch.testing.assert_close(b.double(), a, rtol=2e-4, atol=1e-3 * float(a.abs().max()))
+        x = rgb[:1].clone().requires_grad_(True)
+        probe = torch.randn(1, wide.sampler.n_cones, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+        (wide(x) * probe).sum().backward()
+        assert torch.isfinite(x.grad).all() and float(x.grad.abs().max()) > 0
+
+
+class TestExcitationsFromPlanes:
+    def test_bad_input(self, wide):
+        s = wide.sampler
+        t = s.static_sampling_tables(64, 64)
+        planes = torch.zeros(1, 8, 64, 64, dtype=torch.float64)
+        with pytest.raises(ValueError, match="type_ranks"):
+            s.excitations_from_planes(planes, (3, 3), tables=t)
+        with pytest.raises(ValueError, match="planes must be"):
+            s.excitations_from_planes(planes, (3, 3, 3), tables=t)
+        with pytest.raises(ValueError, match=r"type_ranks\[2\]"):
+            s.excitations_from_planes(torch.zeros(1, 6, 64, 64, dtype=torch.float64), (3, 3, 0), tables=t)
+        with pytest.raises(ValueError, match="tables are for"):
+            s.excitations_from_planes(torch.zeros(1, 8, 32, 32, dtype=torch.float64), (3, 3, 2), tables=t)
+        with pytest.raises(TypeError, match="planes"):
+            s.excitations_from_planes(planes.numpy(), (3, 3, 2), tables=t)
+
+    def test_equals_reduced_images_with_zero_coefficients(self, wide):
+        # full-rank planes through excitations_from_planes at ranks (R, R, R) equal excitations_from_reduced
+        s = wide.sampler
+        r = s.qe_rank
+        red = torch.rand(2, 3, r, 64, 64, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+        a = s.excitations_from_planes(red.reshape(2, 3 * r, 64, 64), (r, r, r))
+        torch.testing.assert_close(a, s.excitations_from_reduced(red), rtol=1e-12, atol=0)
+        assert s.excitations_from_planes(red.reshape(2, 3 * r, 64, 64)[:0], (r, r, r)).shape == (0, s.n_cones)
 
 
 class TestDerivedState:

@@ -305,7 +305,7 @@ def _pixel_major(images: torch.Tensor) -> torch.Tensor:
     planes are fastest stacked as columns (0.27 ms for 6, against 0.68 ms for the 2-D transpose and 1.0 ms for a
     4-D permutation of a strided slice); many, as a 3-D permutation (0.8 ms for 24, against 1.8 ms)."""
     b, r, h, w = images.shape
-    if b * r <= 8:
+    if 0 < b * r <= 8:
         return torch.stack([images[i, j].reshape(h * w) for i in range(b) for j in range(r)], dim=1)
     return images.reshape(b * r, h, w).permute(1, 2, 0).contiguous().view(h * w, b * r)
 
@@ -323,7 +323,8 @@ class StaticSamplingTables(NamedTuple):
         n_cones: the number of cones the tables give (None: all the sampler's N; a subset's size for
             :func:`window_sampling_tables`, whose ``cone_index`` then index that subset).
         type_weights: per cone type, ``(N_c, R)`` its cones' ``coefficients × scale`` in ``cone_index`` order
-            (float64), or None (then formed from ``coefficients`` and ``scale`` on each call).
+            (float64, or the ``dtype`` asked of :meth:`ConeMosaicSampling.static_sampling_tables`), or None (then
+            formed from ``coefficients`` and ``scale`` on each call).
         type_order: ``(N,)`` each cone's row among the types' rows stacked in type order (the inverse of
             ``cat(cone_index)`` when every cone has a type), or None (then formed on each call).
     """
@@ -1012,10 +1013,13 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
         return torch.einsum("crl,blhw->bcrhw", basis, irradiance)
 
     @torch.compiler.disable
-    def static_sampling_tables(self, h: int, w: int) -> StaticSamplingTables:
+    def static_sampling_tables(self, h: int, w: int, dtype: torch.dtype | None = None) -> StaticSamplingTables:
         """Everything the static sampling of an ``(H, W)`` image reads (:class:`StaticSamplingTables`), looked up at
         once: under ``torch.compile`` this call runs eagerly (the derived state is version-checked on every call,
-        module :mod:`retinatorch._cache`), so the sampling itself stays inside the caller's graph."""
+        module :mod:`retinatorch._cache`), so the sampling itself stays inside the caller's graph.
+
+        ``dtype``: the images' dtype, for the CSR values and ``type_weights`` (cast once and kept, not on every
+        product); None keeps them in float64 (they are cast on use). ``coefficients`` stay float64."""
         triplets = self._csr(h, w)
         index = tuple(self._type_index(c) for c in range(3))
         coeff, _, rank, _ = self._qe_factors()
@@ -1026,6 +1030,16 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
             lambda: tuple((coeff * scale[:, None])[i] for i in index),
             key=(self.integration_time_s,),
         )
+        if dtype is not None and dtype != torch.float64:
+            vals = tuple(v for _, _, v in triplets)
+            cast = self._derived.get(
+                "cast_tables",
+                (*vals, *weights),
+                lambda: (tuple(v.to(dtype) for v in vals), tuple(t.to(dtype) for t in weights)),
+                key=(dtype, h, w),
+            )
+            triplets = [(crow, col, v) for (crow, col, _), v in zip(triplets, cast[0])]
+            weights = cast[1]
         order = self._derived.get("type_order", (self.cone_types,), lambda: _type_order(index, self.n_cones))
         return StaticSamplingTables(tuple(triplets), index, coeff, scale, rank, (h, w), None, weights, order)
 
@@ -1052,14 +1066,15 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
             z = z.new_zeros(n, b * r).index_copy(0, where, z)
         return z.reshape(n, b, r).permute(1, 0, 2)  # (B, N, R)
 
-    def _excitations_static(self, reduced: torch.Tensor, tables: StaticSamplingTables) -> torch.Tensor:
-        """``(B, N)`` excitations of static reduced images with the tables' own coefficients: as
-        :meth:`_sample_static` then the coefficients, but each type's ``(N_c, B, R)`` samples are combined with its
-        cones' coefficients times the scale (``tables.type_weights``) as R fused multiply-adds on contiguous rows,
-        before the cones are put in order (so the reorder moves ``(N, B)``, not ``(N, B·R)``)."""
-        b, c, r, h, w = reduced.shape
+    def _excitations_static(self, per_type: list, tables: StaticSamplingTables) -> torch.Tensor:
+        """``(B, N)`` excitations of static reduced images, each type's own ``(B, R_c, H, W)`` (``per_type``, R_c at
+        most the tables' rank), with the tables' coefficients: each type's ``(N_c, B, R_c)`` samples are combined
+        with its cones' coefficients times the scale (``tables.type_weights``) as R_c fused multiply-adds on
+        contiguous rows, before the cones are put in order (so the reorder moves ``(N, B)``, not ``(N, B·R)``)."""
+        ref = next(x for x in per_type if x is not None)
+        b = ref.shape[0]
         n = self.n_cones if tables.n_cones is None else tables.n_cones
-        dev, dt = reduced.device, reduced.dtype
+        dev, dt = ref.device, ref.dtype
         weights = tables.type_weights
         if weights is None:
             scale = torch.as_tensor(tables.scale, dtype=tables.coefficients.dtype, device=tables.coefficients.device)
@@ -1067,17 +1082,18 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
             weights = tuple(full[i] for i in tables.cone_index)
         parts = []
         for k, (crow, col, val) in enumerate(tables.csr):
-            m = tables.cone_index[k].numel()
+            m, images = tables.cone_index[k].numel(), per_type[k]
             if m == 0:
                 continue
-            z = csr_matmul(crow, col, val, _pixel_major(reduced[:, k]), m).view(m, b, r)  # (N_c, B, R)
-            wk = weights[k][:, :r].to(device=dev, dtype=dt)  # (N_c, R)
+            r = images.shape[1]
+            z = csr_matmul(crow, col, val, _pixel_major(images), m).view(m, b, r)  # (N_c, B, R_c)
+            wk = weights[k][:, :r].to(device=dev, dtype=dt)  # (N_c, R_c)
             e = z[..., 0] * wk[:, :1]
             for j in range(1, r):
                 e = e.addcmul(z[..., j], wk[:, j : j + 1])
             parts.append(e)  # (N_c, B)
         if not parts:
-            return reduced.new_zeros(b, n)
+            return ref.new_zeros(b, n)
         e = torch.cat(parts)  # (sum N_c, B) in type order
         order = tables.type_order
         if order is None and sum(i.numel() for i in tables.cone_index) == n:
@@ -1086,6 +1102,55 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
             return e.T[:, order.to(dev)]
         where = torch.cat(tables.cone_index).to(dev)
         return e.new_zeros(n, b).index_copy(0, where, e).T.contiguous()
+
+    def excitations_from_planes(
+        self, planes: torch.Tensor, type_ranks, *, tables: StaticSamplingTables | None = None
+    ) -> torch.Tensor:
+        """Noise-free excitations ``(B, N)`` of static reduced images given per cone type at its own rank.
+
+        As :meth:`excitations_from_reduced` of images ``(B, 3, R, H, W)`` whose type-``c`` images beyond
+        ``type_ranks[c]`` are not needed because its cones' coefficients there are zero: ``planes`` holds only
+        the ones used, type by type (``planes[:, :R_L]`` the L cones' ranks 0..R_L-1, then M's, then S's), so a
+        caller computes ``sum(type_ranks)`` images instead of 3R (the front end's static path,
+        :attr:`~retinatorch.FrontEnd.qe_rank_choice`). Each type's cones use the first R_c of the tables'
+        coefficients.
+
+        Args:
+            planes: ``(B, R_L + R_M + R_S, H, W)``.
+            type_ranks: ``(R_L, R_M, R_S)`` non-negative ints, each at most the tables' rank; 0 only for a type
+                without cones.
+            tables: :meth:`static_sampling_tables` for the image size (looked up when None).
+
+        Returns:
+            ``(B, N)`` in ``planes``' dtype.
+        """
+        _checks.check_tensor(planes, "planes")
+        ranks = tuple(int(v) for v in type_ranks) if isinstance(type_ranks, (tuple, list)) else None
+        if ranks is None or len(ranks) != 3 or any(v < 0 for v in ranks):
+            raise ValueError(f"type_ranks must be 3 non-negative ints (R_L, R_M, R_S), got {type_ranks!r}")
+        if planes.ndim != 4 or planes.shape[1] != sum(ranks):
+            raise ValueError(
+                f"planes must be (B, {sum(ranks)}, H, W) (R_L + R_M + R_S = {ranks}), got shape {tuple(planes.shape)}"
+            )
+        if tables is None:
+            tables = self.static_sampling_tables(*planes.shape[-2:])
+        if tuple(tables.image_size) != planes.shape[-2:]:
+            raise ValueError(
+                f"tables are for {tables.image_size[0]}x{tables.image_size[1]} images, got planes of shape "
+                f"{tuple(planes.shape)}"
+            )
+        for c, (v, idx) in enumerate(zip(ranks, tables.cone_index)):
+            if v > tables.rank or (v == 0 and idx.numel() > 0):
+                raise ValueError(
+                    f"type_ranks[{c}] must be in 1..{tables.rank} for a type with {idx.numel()} cones "
+                    f"(0 only without cones), got {v}"
+                )
+        if planes.shape[0] == 0 or sum(ranks) == 0:  # (no images, or no cones): zeros, in the graph
+            n = self.n_cones if tables.n_cones is None else tables.n_cones
+            return planes.new_zeros(planes.shape[0], n) + planes.sum()
+        offsets = [0, ranks[0], ranks[0] + ranks[1], sum(ranks)]
+        per_type = [planes[:, offsets[c] : offsets[c + 1]] if ranks[c] else None for c in range(3)]
+        return self._excitations_static(per_type, tables)
 
     def _sample_moving(self, reduced: torch.Tensor, eye_deg: torch.Tensor) -> torch.Tensor:
         b, c, r, h, w = reduced.shape
@@ -1172,7 +1237,7 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
         video = frames is not None
         b, t = frames if video else (reduced.shape[0], 1)
         if eye_positions_deg is None and coefficients is None:
-            return self._excitations_static(reduced, tables)
+            return self._excitations_static(list(reduced.unbind(1)), tables)
         if eye_positions_deg is None:
             z = self._sample_static(reduced, tables)
         else:

@@ -307,3 +307,44 @@ class TestWindowSamplingTables:
             rt.mosaic.sampling.window_sampling_tables(full, torch.tensor([0.5]))
         with pytest.raises(ValueError, match="distinct"):  # a repeat would silently lose a row
             rt.mosaic.sampling.window_sampling_tables(full, torch.tensor([3, 3, 7]))
+
+
+class TestStaticSamplingFastPath:
+    """The static sampling combines each type's samples with its cached ``type_weights`` before putting the cones
+    in order (issue #18); the reference is the generic path through explicit per-image coefficients, which
+    gathers ``(B, N, R)`` samples first. Same sums in another order: agreement to round-off (1e-12)."""
+
+    @pytest.mark.parametrize("batch", [1, 5])  # 1·R and 5·R planes: both ways of copying the pixel-major operand
+    def test_equals_the_generic_path(self, mosaic, batch):
+        s = sampler(mosaic, qe_rank_tolerance=1e-12)
+        t = s.static_sampling_tables(40, 50)
+        assert t.type_weights is not None and t.type_order is not None
+        red = torch.rand(batch, 3, s.qe_rank, 40, 50, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+        fast = s.excitations_from_reduced(red, tables=t)
+        generic = s.excitations_from_reduced(red, tables=t, coefficients=s.qe_coefficients[None].expand(batch, -1, -1))
+        torch.testing.assert_close(fast, generic, rtol=1e-12, atol=0)
+        plain = rt.mosaic.sampling.StaticSamplingTables(*t[:7])  # no cached weights or order: formed per call
+        assert plain.type_weights is None and plain.type_order is None
+        torch.testing.assert_close(s.excitations_from_reduced(red, tables=plain), fast, rtol=1e-12, atol=0)
+
+    def test_cached_weights_follow_the_integration_time_and_apertures(self, mosaic):
+        s = sampler(mosaic)
+        x = torch.rand(2, WL.numel(), 40, 50, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+        before = s(x)
+        s.integration_time_s = 2 * s.integration_time_s
+        torch.testing.assert_close(s(x), 2 * before, rtol=1e-12, atol=0)
+        with torch.no_grad():
+            s.aperture_diameter_um.mul_(1.1)
+        ref = rt.ConeMosaicSampling(
+            TestDerivedState._scaled(mosaic, 1.1),
+            wavelengths_nm=WL,
+            pixel_size_deg=PIX,
+            image_size=(40, 50),
+            integration_time_s=s.integration_time_s,
+        )
+        torch.testing.assert_close(s(x), ref(x), rtol=1e-12, atol=0)
+
+    def test_gradients_reach_the_images(self, mosaic):
+        s = sampler(mosaic)
+        red = torch.rand(2, 3, s.qe_rank, 40, 50, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(lambda r: s.excitations_from_reduced(r)[:, :40], (red,), fast_mode=True)
