@@ -41,7 +41,8 @@ def rank_trade() -> list:
         f"## Quantal-efficiency rank: error against time (B={rgb.shape[0]} varied images, 256² over 4°, "
         "float32 time, float64 error, against the full rank)",
         "",
-        "| rank R | budget selecting it (SD) | bound (SD) | measured max error (SD, worst image) | "
+        "| rank R (each type's: L, M, S) | budget selecting it (SD) | bound (SD) | "
+        "measured max error (SD, worst image) | "
         "measured max error (% of the image's mean) | ms/batch |",
         "|---|---|---|---|---|---|",
     ]
@@ -56,7 +57,8 @@ def rank_trade() -> list:
             x = rgb.float()
             t = best_time(lambda f32=f32: f32(x))
         lines.append(
-            f"| {r} | {budget:.3g} | {max(fe.qe_rank_choice.bound_sd):.3g} | {float(err.z.max()):.3g} | "
+            f"| {r} {fe.qe_rank_choice.used_ranks} | {budget:.3g} | {max(fe.qe_rank_choice.bound_sd):.3g} | "
+            f"{float(err.z.max()):.3g} | "
             f"{float(err.relative.max()) * 100:.3g} | {t * 1e3:.0f} |"
         )
     return lines + [""]
@@ -106,8 +108,9 @@ def main():
     lines += [
         "## Low-rank vs spectral path (B=8, 256², 31 λ, float32)",
         "",
-        "Rank R: the quantal efficiency's rank per cone type on the low-rank path; bound: its truncation error bound "
-        "(`fe.qe_rank_choice`, Poisson SDs at the mosaic's mean excitation of the display's white).",
+        "Rank R: the quantal efficiency's largest rank on the low-rank path, then each type's own (L, M, S: the "
+        "static path computes their sum of reduced images); bound: its truncation error bound (`fe.qe_rank_choice`, "
+        "Poisson SDs at the mosaic's mean excitation of the display's white).",
         "",
         "| configuration | rank R | bound SD | low-rank ms | spectral ms | speed-up | images/s low-rank | "
         "FFT floor ms |",
@@ -127,7 +130,7 @@ def main():
             k = fe.optics.psf_size_px
             n = _padded_size(256, k)
             x = torch.rand(8, 3, n, n)
-            y = torch.rand(8, 3 * fe.qe_rank, n, n // 2 + 1, dtype=torch.complex64)
+            y = torch.rand(8, sum(fe.qe_rank_choice.used_ranks), n, n // 2 + 1, dtype=torch.complex64)
             floor = best_time(lambda: torch.fft.rfft2(x)) + best_time(lambda: irfft2_cropped(y, (n, n), (256, 256)))
             if not kw.get("eccentricity_varying", True):
                 rad = fe.display(rgb)
@@ -139,7 +142,8 @@ def main():
                     t_low,
                 )
         lines.append(
-            f"| {label} | {fe.qe_rank} | {max(fe.qe_rank_choice.bound_sd):.2g} | {t_low * 1e3:.0f} | "
+            f"| {label} | {fe.qe_rank} {fe.qe_rank_choice.used_ranks} | {max(fe.qe_rank_choice.bound_sd):.2g} | "
+            f"{t_low * 1e3:.0f} | "
             f"{t_spec * 1e3:.0f} | {t_spec / t_low:.1f}x | {8 / t_low:.0f} | {floor * 1e3:.0f} |"
         )
     lines += [

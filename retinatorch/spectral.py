@@ -304,9 +304,13 @@ def srgb_decode(v: torch.Tensor) -> torch.Tensor:
         >>> round(float(srgb_decode(torch.tensor(0.5, dtype=torch.float64))), 6)
         0.214041
     """
-    lin = v / 12.92
-    power = torch.exp(2.4 * torch.log((v.clamp(min=0.04045) + 0.055) / 1.055))  # 2.7x faster than ** 2.4 on CPU
-    return torch.where(v <= 0.04045, lin, power)
+    if torch.is_grad_enabled() and v.requires_grad:
+        lin = v / 12.92
+        power = torch.exp(2.4 * torch.log((v.clamp(min=0.04045) + 0.055) / 1.055))  # 2.7x faster than ** 2.4 on CPU
+        return torch.where(v <= 0.04045, lin, power)
+    # without a graph: the same operations in place on one fresh tensor (fewer passes over memory, same numbers)
+    power = v.clamp(min=0.04045).add_(0.055).div_(1.055).log_().mul_(2.4).exp_()
+    return torch.where(v <= 0.04045, v / 12.92, power, out=power)
 
 
 def srgb_encode(r: torch.Tensor) -> torch.Tensor:
