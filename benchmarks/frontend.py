@@ -28,9 +28,10 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def rank_trade() -> list:
     """The quantal efficiency's rank against its error and time: for each rank R the budget that selects it (the
-    largest type's bound at R), the bound, and the measured error per image (``rt.excitation_errors``: Poisson
-    SDs and relative to the image's own mean excitation per cone type, worst image) on the varied image set
-    against the full rank, B=8 (the set's images at 256²), float32 time and float64 error."""
+    largest type's bound at R) and the default budget (0.1 SD, whose types use different ranks), the bound, and
+    the measured error per image (``rt.excitation_errors``: Poisson SDs and relative to the image's own mean
+    excitation per cone type, worst image) on the varied image set against the full rank, B=8 (the set's images
+    at 256²), float32 time and float64 error."""
     images = load_images(256).double()
     rgb = images[:8] if images.shape[0] >= 8 else images
     exact = rt.FrontEnd.human(image_size=256, field_of_view_deg=4.0, qe_error_budget_sd=0.0)
@@ -46,11 +47,16 @@ def rank_trade() -> list:
         "measured max error (% of the image's mean) | ms/batch |",
         "|---|---|---|---|---|---|",
     ]
-    for r in range(1, exact.qe_rank + 1):
-        budget = max(b[r - 1] for b in bounds)
+    # the budgets that select each uniform rank, and the default (whose types may use different ranks)
+    budgets = {max(b[r - 1] for b in bounds) for r in range(1, exact.qe_rank + 1)}
+    budgets.add(rt.FrontEndDefaults().qe_error_budget_sd)
+    seen = set()
+    for budget in sorted(budgets, reverse=True):
         fe = rt.FrontEnd(exact.display, exact.optics, exact.sampler, qe_error_budget_sd=budget)
-        if fe.qe_rank != r:
-            continue  # (a rank that no budget selects: a higher one is as cheap to bound)
+        r = fe.qe_rank
+        if fe.qe_rank_choice.used_ranks in seen:
+            continue  # (a budget selecting the same ranks as a larger one)
+        seen.add(fe.qe_rank_choice.used_ranks)
         with torch.no_grad():
             err = rt.excitation_errors(fe(rgb), ref, fe.sampler.cone_types)
             f32 = copy.deepcopy(fe).to(torch.float32)
