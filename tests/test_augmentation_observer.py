@@ -34,7 +34,10 @@ class TestRandomObserver:
         aug = RandomObserver(sampler, p=0.0)
         x = _irradiance(2)
         y, p = aug(x, generator=torch.Generator().manual_seed(0), return_params=True)
-        assert torch.equal(y, sampler(x))  # exactly: the sampler's own factors
+        # the sampler's own factors: the same sums, in another order (the plain static sampling combines each
+        # type's samples with its coefficients x scale before the reorder, the per-observer path after), so
+        # equal to float64 round-off
+        torch.testing.assert_close(y, sampler(x), rtol=1e-13, atol=0)
         assert bool((p["lens_density_scale"] == 1).all()) and bool((p["lambda_max_shift_nm"] == 0).all())
 
     def test_batch_equals_per_sample(self, sampler):
