@@ -109,6 +109,40 @@ class PupilSampling:
     wavelengths_nm: torch.Tensor
 
 
+def _pupil_grid_arguments(
+    num_samples, wavelengths_nm, sample_spacing_arcmin, measured_pupil_diameter_mm, pupil_diameter_mm
+) -> tuple:
+    """The checked arguments of :func:`pupil_sampling` and :func:`pupil_window`: ``(N, wavelengths (L,) float64,
+    Δθ in radians, measured pupil mm, calculation pupil mm)``."""
+    n = int(num_samples)
+    if n < 8:
+        raise ValueError(f"num_samples must be >= 8, got {num_samples}")
+    wl = _checks.as_tensor(wavelengths_nm, "wavelengths_nm", dtype=torch.float64).flatten()
+    _checks.check_finite(wl, "wavelengths_nm")
+    if wl.numel() == 0 or bool((wl <= 0).any()):
+        raise ValueError(f"wavelengths_nm must be > 0 (at least one), got {wl.tolist()}")
+    dth = _checks.check_positive_scalar(sample_spacing_arcmin, "sample_spacing_arcmin") / ARCMIN_PER_RADIAN
+    p_meas = _checks.check_positive_scalar(measured_pupil_diameter_mm, "measured_pupil_diameter_mm")
+    p = _checks.check_positive_scalar(pupil_diameter_mm, "pupil_diameter_mm")
+    if p > p_meas * (1 + 1e-12):
+        raise ValueError(
+            f"pupil_diameter_mm ({p}) must not exceed measured_pupil_diameter_mm ({p_meas}): "
+            "Zernike coefficients do not extrapolate beyond the measured pupil"
+        )
+    return n, wl, dth, p_meas, p
+
+
+def _aperture_diameters(aperture_diameter_mm, batch: int, device) -> torch.Tensor:
+    """``aperture_diameter_mm`` of :func:`psf_from_pupil` / :func:`window_intensity` checked: ``(1 or B,)``
+    float64 on ``device``, finite and > 0."""
+    d = torch.as_tensor(aperture_diameter_mm, dtype=torch.float64).to(device).reshape(-1)
+    if d.numel() not in (1, batch):
+        raise ValueError(f"aperture_diameter_mm must be a scalar or ({batch},), got shape {tuple(d.shape)}")
+    if not bool(torch.isfinite(d).all()) or bool((d <= 0).any()):
+        raise ValueError(f"aperture_diameter_mm must be finite and > 0, got {d.tolist()}")
+    return d
+
+
 def pupil_sampling(
     n_coefficients: int,
     *,
@@ -120,21 +154,9 @@ def pupil_sampling(
     check_nyquist: bool = True,
 ) -> PupilSampling:
     """Pupil grid and Zernike basis for :func:`psf_from_pupil` (see the module docstring)."""
-    n = int(num_samples)
-    if n < 8:
-        raise ValueError(f"num_samples must be >= 8, got {num_samples}")
-    wl = _checks.as_tensor(wavelengths_nm, "wavelengths_nm", dtype=torch.float64).flatten()
-    _checks.check_finite(wl, "wavelengths_nm")
-    if bool((wl <= 0).any()):
-        raise ValueError(f"wavelengths_nm must be > 0, got {wl.tolist()}")
-    dth = _checks.check_positive_scalar(sample_spacing_arcmin, "sample_spacing_arcmin") / ARCMIN_PER_RADIAN
-    p_meas = _checks.check_positive_scalar(measured_pupil_diameter_mm, "measured_pupil_diameter_mm")
-    p = _checks.check_positive_scalar(pupil_diameter_mm, "pupil_diameter_mm")
-    if p > p_meas * (1 + 1e-12):
-        raise ValueError(
-            f"pupil_diameter_mm ({p}) must not exceed measured_pupil_diameter_mm ({p_meas}): "
-            "Zernike coefficients do not extrapolate beyond the measured pupil"
-        )
+    n, wl, dth, p_meas, p = _pupil_grid_arguments(
+        num_samples, wavelengths_nm, sample_spacing_arcmin, measured_pupil_diameter_mm, pupil_diameter_mm
+    )
     if check_nyquist:
         max_spacing = float(wl.min()) * 1e-6 / (2 * p) * ARCMIN_PER_RADIAN
         if sample_spacing_arcmin > max_spacing * (1 + 1e-9):
@@ -222,15 +244,20 @@ def check_phase_sampling(wavefront_um: torch.Tensor, sampling: PupilSampling) ->
         pos = torch.searchsorted(idx, below).clamp(max=m - 1)
         v_ok = (torch.gather(idx, 1, pos) == below) & valid & torch.gather(valid, 1, pos)
         dv = ((w - torch.gather(w, -1, pos.expand(w.shape))).abs() * v_ok).amax(-1)
-        step = torch.maximum(dh, dv).to(torch.float64)  # (B, L) µm
-        waves = step / (sampling.wavelengths_nm.to(step) * 1e-3)
-        worst = float(waves.max())
+    _check_waves_per_sample(torch.maximum(dh, dv), sampling.wavelengths_nm, n)
+
+
+def _check_waves_per_sample(step_um: torch.Tensor, wavelengths_nm: torch.Tensor, num_samples: int) -> None:
+    """Raise if the largest wavefront step ``(B, L)`` µm between neighbouring pupil samples is >= λ/2
+    (condition 2; the step of :func:`check_phase_sampling` or :func:`check_window_phase`)."""
+    waves = step_um.to(torch.float64) / (wavelengths_nm.to(step_um.device, torch.float64) * 1e-3)
+    worst = float(waves.max())
     if worst >= 0.5:
-        L = int(waves.amax(0).argmax())
+        lam = float(wavelengths_nm[int(waves.amax(0).argmax())])
         raise ValueError(
             f"the pupil is under-sampled: the wavefront changes by {worst:.2f} waves between neighbouring pupil "
-            f"samples at {float(sampling.wavelengths_nm[L]):g} nm (must be < 0.5): the PSF (geometric blur) "
-            f"does not fit in its {n}-sample field; increase num_samples"
+            f"samples at {lam:g} nm (must be < 0.5): the PSF (geometric blur) does not fit in its "
+            f"{num_samples}-sample field; increase num_samples"
         )
 
 
@@ -282,13 +309,7 @@ def psf_from_pupil(
     if stiles_crawford_rho_per_mm2:
         amp = amp * 10.0 ** (-float(stiles_crawford_rho_per_mm2) * sampling.r2_mm2.to(dtype=dtype, device=dev))
     if aperture_diameter_mm is not None:
-        d = torch.as_tensor(aperture_diameter_mm, dtype=torch.float64).to(dev).reshape(-1)
-        if d.numel() not in (1, zernike_um.shape[0]):
-            raise ValueError(
-                f"aperture_diameter_mm must be a scalar or ({zernike_um.shape[0]},), got shape {tuple(d.shape)}"
-            )
-        if not bool(torch.isfinite(d).all()) or bool((d <= 0).any()):
-            raise ValueError(f"aperture_diameter_mm must be finite and > 0, got {d.tolist()}")
+        d = _aperture_diameters(aperture_diameter_mm, zernike_um.shape[0], dev)
         inside = sampling.r2_mm2.to(dev)[None] <= (d / 2).reshape(-1, 1, 1) ** 2 * (1 + 1e-12)  # (B, L, M)
         if bool((inside & sampling.valid.to(dev)[None]).sum(-1).min() < 4):
             raise ValueError(f"aperture_diameter_mm={d.min().item():g} covers fewer than 4 pupil samples")
@@ -464,22 +485,10 @@ def pupil_window(
         >>> w.basis.shape, int(w.inside.sum())
         (torch.Size([1, 15, 51, 51]), 2025)
     """
-    n = int(num_samples)
-    if n < 8:
-        raise ValueError(f"num_samples must be >= 8, got {num_samples}")
-    wl = _checks.as_tensor(wavelengths_nm, "wavelengths_nm", dtype=torch.float64).flatten()
-    _checks.check_finite(wl, "wavelengths_nm")
-    if wl.numel() == 0 or bool((wl <= 0).any()):
-        raise ValueError(f"wavelengths_nm must be > 0 (at least one), got {wl.tolist()}")
-    spacing = _checks.check_positive_scalar(sample_spacing_arcmin, "sample_spacing_arcmin")
-    dth = spacing / ARCMIN_PER_RADIAN
-    p_meas = _checks.check_positive_scalar(measured_pupil_diameter_mm, "measured_pupil_diameter_mm")
-    p = _checks.check_positive_scalar(pupil_diameter_mm, "pupil_diameter_mm")
-    if p > p_meas * (1 + 1e-12):
-        raise ValueError(
-            f"pupil_diameter_mm ({p}) must not exceed measured_pupil_diameter_mm ({p_meas}): "
-            "Zernike coefficients do not extrapolate beyond the measured pupil"
-        )
+    n, wl, dth, p_meas, p = _pupil_grid_arguments(
+        num_samples, wavelengths_nm, sample_spacing_arcmin, measured_pupil_diameter_mm, pupil_diameter_mm
+    )
+    spacing = float(sample_spacing_arcmin)  # (checked above)
     dx = wl * 1e-6 / dth / n  # (L,) mm per pupil sample
     h = int(math.floor(p / (2 * float(dx.min()))))
     w = 2 * h + 1
@@ -542,15 +551,7 @@ def check_window_phase(wavefront_um: torch.Tensor, window: PupilWindow) -> None:
         inside = window.inside.to(w.device)
         dh = ((w[..., :, 1:] - w[..., :, :-1]).abs() * (inside[..., :, 1:] & inside[..., :, :-1])).amax((-2, -1))
         dv = ((w[..., 1:, :] - w[..., :-1, :]).abs() * (inside[..., 1:, :] & inside[..., :-1, :])).amax((-2, -1))
-        waves = torch.maximum(dh, dv).to(torch.float64) / (window.wavelengths_nm.to(w.device) * 1e-3)
-        worst = float(waves.max())
-    if worst >= 0.5:
-        lam = float(window.wavelengths_nm[int(waves.amax(0).argmax())])
-        raise ValueError(
-            f"the pupil is under-sampled: the wavefront changes by {worst:.2f} waves between neighbouring pupil "
-            f"samples at {lam:g} nm (must be < 0.5): the PSF (geometric blur) does not fit in its "
-            f"{window.num_samples}-sample field; increase num_samples"
-        )
+    _check_waves_per_sample(torch.maximum(dh, dv), window.wavelengths_nm, window.num_samples)
 
 
 def window_intensity(
@@ -605,13 +606,7 @@ def window_intensity(
         amp = amp * 10.0 ** (-float(stiles_crawford_rho_per_mm2) * window.r2_mm2.to(device=dev, dtype=dtype))
     amp = amp[None]
     if aperture_diameter_mm is not None:
-        d = torch.as_tensor(aperture_diameter_mm, dtype=torch.float64).to(dev).reshape(-1)
-        if d.numel() not in (1, zernike_um.shape[0]):
-            raise ValueError(
-                f"aperture_diameter_mm must be a scalar or ({zernike_um.shape[0]},), got shape {tuple(d.shape)}"
-            )
-        if not bool(torch.isfinite(d).all()) or bool((d <= 0).any()):
-            raise ValueError(f"aperture_diameter_mm must be finite and > 0, got {d.tolist()}")
+        d = _aperture_diameters(aperture_diameter_mm, zernike_um.shape[0], dev)
         stop = window.r2_mm2.to(dev)[None] <= (d / 2).reshape(-1, 1, 1, 1) ** 2 * (1 + 1e-12)  # (B, L, W, W)
         stop = stop & inside
         if _checks.input_checks_enabled() and int(stop.flatten(2).sum(-1).min()) < 4:
