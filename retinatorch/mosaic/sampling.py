@@ -1056,15 +1056,21 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
             where.append(idx)
         if not parts:
             return reduced.new_zeros(b, n, r)
-        where = torch.cat(where).to(reduced.device)
         z = torch.cat(parts)  # (sum N_c, B·R) in type order
-        if where.numel() == n:  # every cone has a type: one gather into cone order (not one full copy per type)
-            slot = torch.empty_like(where)
-            slot[where] = torch.arange(n, device=where.device)
-            z = z[slot]
+        order = self._cone_order(tables, n)
+        if order is not None:  # every cone has a type: one gather into cone order (not one full copy per type)
+            z = z[order.to(z.device)]
         else:
-            z = z.new_zeros(n, b * r).index_copy(0, where, z)
+            z = z.new_zeros(n, b * r).index_copy(0, torch.cat(where).to(z.device), z)
         return z.reshape(n, b, r).permute(1, 0, 2)  # (B, N, R)
+
+    @staticmethod
+    def _cone_order(tables: StaticSamplingTables, n: int) -> torch.Tensor | None:
+        """Each cone's row among the types' rows stacked in type order (``tables.type_order``, else formed here),
+        or None when some cone has no type."""
+        if tables.type_order is not None:
+            return tables.type_order
+        return _type_order(tables.cone_index, n)
 
     def _excitations_static(self, per_type: list, tables: StaticSamplingTables) -> torch.Tensor:
         """``(B, N)`` excitations of static reduced images, each type's own ``(B, R_c, H, W)`` (``per_type``, R_c at
@@ -1095,9 +1101,7 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
         if not parts:
             return ref.new_zeros(b, n)
         e = torch.cat(parts)  # (sum N_c, B) in type order
-        order = tables.type_order
-        if order is None and sum(i.numel() for i in tables.cone_index) == n:
-            order = _type_order(tables.cone_index, n)
+        order = self._cone_order(tables, n)
         if order is not None:  # every cone has a type: one gather into cone order, transposed on the way
             return e.T[:, order.to(dev)]
         where = torch.cat(tables.cone_index).to(dev)
