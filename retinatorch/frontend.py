@@ -83,8 +83,8 @@ class FrontEndDefaults:
     auto_zone_probe_images: int = 2
     auto_zone_probe_seed: int = 0
     #: the quantal efficiency's low-rank truncation error budget, Poisson SDs at the mosaic's mean excitation of
-    #: the display's white (:class:`QERankChoice`): 0.1 keeps 3 ranks per type over a 4° standard mosaic at 5 ms,
-    #: instead of the 6 of ``qe_rank_tolerance=1e-6``
+    #: the display's white (:class:`QERankChoice`): 0.1 keeps ranks 3, 3 and 2 (L, M, S) over a 4° standard mosaic
+    #: at 5 ms, instead of the 6 of ``qe_rank_tolerance=1e-6``
     qe_error_budget_sd: float = 0.1
 
 
@@ -148,7 +148,8 @@ def _check_convolution_memory(lin, n_kernels: int, padded_size, what: str) -> No
 _ZONE_BATCH_BYTES = 1 << 29
 
 
-#: on the CPU the static low-rank path runs its images in chunks whose 3R product spectra take at most this many
+#: on the CPU the static low-rank path runs its images in chunks whose product spectra (one per reduced image
+#: computed) take at most this many
 #: bytes (the transforms then work in cache: 1.7x faster for 8 images at 256² than the whole batch at once); on
 #: other devices the batch goes at once
 _CPU_CHUNK_BYTES = 1 << 23
@@ -500,8 +501,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
                     need[c] = int(ok[0]) + 1 if budget and ok.numel() else full
                 learnable = any(p.requires_grad for p in s.parameters())
                 rank = full if learnable else max(max(need), 1)
-                present = [bool((s.cone_types == c).any()) for c in range(3)]
-                used = tuple((full if learnable else need[c]) if present[c] else 0 for c in range(3))
+                used = tuple(full if learnable and need[c] else need[c] for c in range(3))  # (0: no such cones)
                 return QERankChoice(
                     rank,
                     tuple(need),
@@ -1098,6 +1098,27 @@ class FrontEnd(DerivedStateMixin, nn.Module):
 
         return self._derived.get("plane_kernels", (tables.otf, tables.sums, tables.ambient_image), build, key=used)
 
+    def _convolved(
+        self, rgb: torch.Tensor, tables: LowRankTables, otf, sums, const, padded_size, *, phase=None, extra=None
+    ) -> tuple:
+        """``(Σ_p lin_p ⊛ K_{o,p} + const (B, O, H, W), the luminance scale (B,) or None)`` of checked images: the
+        display's linear intensities (with the off-axis falloff, before the PSF as in ISETBio) through the kernel
+        spectra ``otf`` ``(O, P, F1, F2)`` on ``padded_size`` (:meth:`_convolve_kernels`), without the ambient image
+        and the scale, which each caller adds where it is cheapest. Shared by the static, plane and moving paths."""
+        self._check_linear_display()
+        lin = self.display.linear_intensities(rgb)  # (B, P, H, W)
+        scale = self.display.luminance_scale(lin)
+        if tables.off_axis is not None:
+            lin = lin * tables.off_axis
+        b, _, h, w = lin.shape
+        if b == 0:  # an empty batch: an empty result (the FFT libraries refuse zero-length transforms), in the
+            return lin.new_zeros(b, otf.shape[0], h, w) + lin.sum(), scale  # graph (a zero-size backward works)
+        _check_convolution_memory(lin, otf.shape[0], padded_size, "low-rank path")
+        y = self._convolve_kernels(
+            lin, otf[None], sums[None], const, self.optics.padding, padded_size, phase=phase, extra=extra
+        )
+        return y, scale
+
     def _plane_excitations(self, rgb: torch.Tensor, tables: LowRankTables, planes) -> torch.Tensor:
         """The static path's ``(B, N)`` from only the reduced images the types use ``(B, sum R_c, H, W)``
         (:meth:`_plane_kernels`; :meth:`_reduced_lowrank` computes all 3R). The sampling is linear, so the ambient
@@ -1105,19 +1126,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         multiplies the excitations rather than the images."""
         idx, otf, sums, amb = planes
         used, s = self.qe_rank_choice.used_ranks, self.sampler
-        lin = self.display.linear_intensities(rgb)
-        scale = self.display.luminance_scale(lin)
-        if tables.off_axis is not None:
-            lin = lin * tables.off_axis
-        b, _, h, w = lin.shape
-        if b == 0:
-            return (
-                lin.new_zeros(b, s.n_cones if tables.sampling.n_cones is None else tables.sampling.n_cones) + lin.sum()
-            )
-        _check_convolution_memory(lin, idx.numel(), tables.padded_size, "low-rank path")
-        y = self._convolve_kernels(
-            lin, otf[None], sums[None], tables.const[:, idx], self.optics.padding, tables.padded_size
-        )
+        y, scale = self._convolved(rgb, tables, otf, sums, tables.const[:, idx], tables.padded_size)
         e = s.excitations_from_planes(y, used, tables=tables.sampling)
         if amb is not None:
             e = e + self._derived.get(
@@ -1132,24 +1141,13 @@ class FrontEnd(DerivedStateMixin, nn.Module):
 
     def _reduced_lowrank(self, rgb: torch.Tensor, tables: LowRankTables) -> torch.Tensor:
         """:meth:`reduced_images_lowrank` of checked images, with its tables (no look-up: traced as is)."""
-        self._check_linear_display()
-        lin = self.display.linear_intensities(rgb)  # (B, P, H, W)
-        scale = self.display.luminance_scale(lin)
-        if tables.off_axis is not None:  # the per-pixel falloff multiplies the irradiance before the PSF (ISETBio)
-            lin = lin * tables.off_axis
-        b, p, h, w = lin.shape
-        c, r = 3, tables.sampling.rank
-        if b == 0:  # an empty batch: an empty result (the FFT libraries refuse zero-length transforms), in the
-            return lin.new_zeros(b, c, r, h, w) + lin.sum()  # graph (a zero-size backward works)
-        hp, wp = tables.padded_size
-        _check_convolution_memory(lin, c * r, (hp, wp), "low-rank path")
-        otf, sums, const = tables.otf, tables.sums, tables.const
-        y = self._convolve_kernels(lin, otf[None], sums[None], const, self.optics.padding, (hp, wp))
+        y, scale = self._convolved(rgb, tables, tables.otf, tables.sums, tables.const, tables.padded_size)
         if tables.ambient_image is not None:
             y = y + tables.ambient_image
         if scale is not None:
             y = y * scale.reshape(-1, 1, 1, 1)
-        return y.reshape(b, c, r, h, w)
+        b, _, h, w = y.shape
+        return y.reshape(b, 3, tables.sampling.rank, h, w)
 
     @_checks.full_precision
     def excitations(self, rgb: torch.Tensor, *, generator=None) -> torch.Tensor:
@@ -1193,7 +1191,6 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             def chunk(x):  # the reduced images each type uses only (one inverse FFT each), when that is fewer
                 if planes is None:
                     return s.excitations_from_reduced(self._reduced_lowrank(x, tables), tables=tables.sampling)
-                self._check_linear_display()
                 return self._plane_excitations(x, tables, planes)
 
             n_kernels = tables.otf.shape[0] if planes is None else planes[0].numel()
@@ -1467,15 +1464,9 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         r = tables.sampling.rank
         n = _images_per_chunk(rgb, otf.shape[0], padded)
         out = []
-        for i in range(0, b, n):  # in chunks on the CPU (as the static path): the same grid and tables for each
-            lin = self.display.linear_intensities(rgb[i : i + n])  # (per chunk: the decode then works in cache)
-            scale = self.display.luminance_scale(lin)
-            if tables.off_axis is not None:
-                lin = lin * tables.off_axis
+        for i in range(0, b, n):  # in chunks on the CPU (as the static path; each decoded there, in cache)
             phase = shift_phase(padded, shift_r[i : i + n], shift_c[i : i + n], interpolation=interpolation)
-            y = self._convolve_kernels(
-                lin, otf[None], sums[None], const, self.optics.padding, padded, phase=phase, extra=amb
-            )
+            y, scale = self._convolved(rgb[i : i + n], tables, otf, sums, const, padded, phase=phase, extra=amb)
             if scale is not None:
                 y = y * scale.reshape(-1, 1, 1, 1)
             reduced = y.reshape(y.shape[0], 3, r, h, w)
