@@ -576,32 +576,10 @@ class RandomEye(_Random):
                 zernike_um, defocus_diopters=defocus_diopters, pupil_diameter_mm=pupil_diameter_mm, dtype=dtype
             )
         dev = o.wavelengths_nm.device
-        z = _checks.check_finite(_checks.as_tensor(zernike_um, "zernike_um", dtype=dtype, device=dev), "zernike_um")
-        _checks.check_ndim(z, "zernike_um", 2, "(B, J)")
-        n_coeff = o.zernike_um.shape[-1]
-        if z.shape[1] > n_coeff:
-            raise ValueError(f"zernike_um has {z.shape[1]} coefficients; this layer's pupil basis holds {n_coeff}")
-        z = nn.functional.pad(z, (0, n_coeff - z.shape[1]))
+        z, d, aperture = o.psf_arguments(zernike_um, defocus_diopters, pupil_diameter_mm, dtype)
         b = z.shape[0]
-        d = (
-            o.defocus_diopters.to(dtype)
-            if defocus_diopters is None
-            else torch.as_tensor(defocus_diopters, dtype=dtype, device=dev)
-        )
-        if d.ndim and d.numel() not in (1, b):
-            raise ValueError(f"defocus_diopters must be a scalar or ({b},), got shape {tuple(d.shape)}")
         d = d.reshape(-1).expand(b) if d.ndim else d
-        aperture = None
-        if pupil_diameter_mm is not None:
-            aperture = torch.as_tensor(pupil_diameter_mm, dtype=torch.float64, device=dev).reshape(-1)
-            if aperture.numel() not in (1, b):
-                raise ValueError(f"pupil_diameter_mm must be a scalar or ({b},), got shape {tuple(aperture.shape)}")
-            if _checks.input_checks_enabled() and bool((aperture > o.pupil_diameter_mm * (1 + 1e-12)).any()):
-                raise ValueError(
-                    f"pupil_diameter_mm must be <= this layer's pupil ({o.pupil_diameter_mm:g} mm), "
-                    f"got max {float(aperture.max()):g}"
-                )
-            aperture = aperture.expand(b)
+        aperture = None if aperture is None else aperture.expand(b)
         checks = _checks.input_checks_enabled()
         out = []
         for _, window, matrix in self._fast_psf_tables(dtype, dev):

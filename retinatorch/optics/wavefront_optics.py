@@ -797,27 +797,46 @@ class WavefrontOptics(DerivedStateMixin, nn.Module):
         diffraction (``psf_size_px``). Eyes whose blur exceeds the support the layer was built for raise the
         pupil-sampling error. The PSFs are computed on the device of this layer's buffers.
         """
+        return self._blocked_pixel_psf(*self.psf_arguments(zernike_um, defocus_diopters, pupil_diameter_mm, dtype))
+
+    def psf_arguments(self, zernike_um, defocus_diopters=None, pupil_diameter_mm=None, dtype=torch.float64) -> tuple:
+        """The arguments of :meth:`psf_for` checked and put in its form, for it and for other PSF paths on this
+        layer's plan (:meth:`~retinatorch.augmentation.RandomEye.psf_for`).
+
+        Returns:
+            ``(zernike_um (B, J_layer) in dtype, zero-padded to the layer's basis; defocus: scalar or (B,) in dtype,
+            the layer's own when None; pupils (B,) float64 or None)``, on the device of the layer's buffers.
+
+        Raises:
+            ValueError: non-finite or non-``(B, J)`` coefficients, more of them than the layer's basis holds,
+                defocus or pupils neither scalar nor ``(B,)``, pupils above the layer's.
+        """
         dev = self.wavelengths_nm.device
         z = _checks.check_finite(_checks.as_tensor(zernike_um, "zernike_um", dtype=dtype, device=dev), "zernike_um")
         _checks.check_ndim(z, "zernike_um", 2, "(B, J)")
-        n_coeff = self._sampling().basis.shape[1]
+        n_coeff = self.zernike_um.shape[-1]  # (the plan's pupil basis holds as many; not built here)
         if z.shape[1] > n_coeff:
             raise ValueError(f"zernike_um has {z.shape[1]} coefficients; this layer's pupil basis holds {n_coeff}")
         z = nn.functional.pad(z, (0, n_coeff - z.shape[1]))
+        b = z.shape[0]
         d = (
             self.defocus_diopters.to(dtype)
             if defocus_diopters is None
             else torch.as_tensor(defocus_diopters, dtype=dtype, device=dev)
         )
+        if d.ndim and d.numel() not in (1, b):
+            raise ValueError(f"defocus_diopters must be a scalar or ({b},), got shape {tuple(d.shape)}")
         aperture = None
         if pupil_diameter_mm is not None:
             aperture = torch.as_tensor(pupil_diameter_mm, dtype=torch.float64, device=dev).reshape(-1)
+            if aperture.numel() not in (1, b):
+                raise ValueError(f"pupil_diameter_mm must be a scalar or ({b},), got shape {tuple(aperture.shape)}")
             if _checks.input_checks_enabled() and bool((aperture > self.pupil_diameter_mm * (1 + 1e-12)).any()):
                 raise ValueError(
                     f"pupil_diameter_mm must be <= this layer's pupil ({self.pupil_diameter_mm:g} mm), "
                     f"got max {float(aperture.max()):g}"
                 )
-        return self._blocked_pixel_psf(z, d, aperture)
+        return z, d, aperture
 
     def _compute_psf(self, dtype) -> torch.Tensor:
         z = self.zernike_um.to(dtype)

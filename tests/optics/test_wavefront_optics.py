@@ -602,3 +602,20 @@ class TestCroppedInverse:
             irfft2_cropped(spec, (6, 8), (7, 8))
         with pytest.raises(ValueError, match="padded_size"):
             irfft2_cropped(spec, (5, 8), (5, 8))
+
+
+def test_psf_arguments_checked_for_every_psf_path(human):
+    # WavefrontOptics.psf_for and RandomEye.psf_for share these checks (psf_arguments): clear errors naming the
+    # argument, and the normal form (zero-padded coefficients, the layer's own defocus when None)
+    z = torch.zeros(2, 6, dtype=torch.float64)
+    zz, d, pupils = human.psf_arguments(z)
+    assert zz.shape == (2, human.zernike_um.shape[-1]) and bool((zz == 0).all()) and pupils is None
+    assert torch.equal(d, human.defocus_diopters)
+    with pytest.raises(ValueError, match="defocus_diopters must be a scalar or"):
+        human.psf_for(z, defocus_diopters=torch.zeros(3))
+    with pytest.raises(ValueError, match="pupil_diameter_mm must be a scalar or"):
+        human.psf_for(z, pupil_diameter_mm=torch.full((3,), 2.0))
+    with pytest.raises(ValueError, match="pupil_diameter_mm must be <="):
+        human.psf_for(z, pupil_diameter_mm=human.pupil_diameter_mm + 1.0)
+    with pytest.raises(ValueError, match="coefficients"):
+        human.psf_for(torch.zeros(2, 200, dtype=torch.float64))
