@@ -46,6 +46,18 @@ CYCLES_PER_DEG = 6.0
 TILT_DEG = 10.0  # class 0: -10 deg, class 1: +10 deg from vertical
 WAVELENGTHS_NM = (430.0, 470.0, 510.0, 550.0, 590.0, 630.0, 670.0)
 MEAN_LUMINANCE_CD_M2 = 50.0
+# the random eyes: psf_radius_factor=4 keeps the PSF support small (speed); the sampling plan holds the drawn
+# defocus plus a learnable offset of up to 1 D
+EYE_KWARGS = dict(
+    pupil_diameter_mm=3.0,
+    pupil_range_mm=(2.0, 3.0),
+    defocus_range_diopters=(-0.25, 0.25),
+    astigmatism_range_um=(-0.03, 0.03),
+    coefficient_clip_sd=1.5,
+    max_defocus_diopters=1.25,
+    psf_radius_factor=4.0,
+    allow_negative_radiance=True,
+)
 INTEGRATION_TIME_S = 0.05  # ~500 R* per L cone: photon noise limits the lowest contrasts
 
 
@@ -74,20 +86,7 @@ class EyeFrontEnd(nn.Module):
         super().__init__()
         wl = torch.tensor(WAVELENGTHS_NM, dtype=torch.float64)
         self.display = rt.DisplayToSpectral("natural", wavelengths_nm=wl, mean_luminance_cd_m2=MEAN_LUMINANCE_CD_M2)
-        # psf_radius_factor=4 keeps the PSF support small (speed); the sampling plan holds the drawn defocus
-        # plus a learnable offset of up to 1 D
-        self.eye = RandomEye(
-            wavelengths_nm=wl,
-            pixel_size_deg=PIXEL_DEG,
-            pupil_diameter_mm=3.0,
-            pupil_range_mm=(2.0, 3.0),
-            defocus_range_diopters=(-0.25, 0.25),
-            astigmatism_range_um=(-0.03, 0.03),
-            coefficient_clip_sd=1.5,
-            max_defocus_diopters=1.25,
-            psf_radius_factor=4.0,
-            allow_negative_radiance=True,
-        )
+        self.eye = RandomEye(wavelengths_nm=wl, pixel_size_deg=PIXEL_DEG, **EYE_KWARGS)
         size_deg = 0.85 * IMAGE_PX * PIXEL_DEG
         mosaic = rt.ConeMosaic.generate(size_deg=size_deg, seed=seed)
         self.sampler = rt.ConeMosaicSampling(

@@ -226,22 +226,10 @@ class TestAccuracyInTheExample:
         spec = importlib.util.spec_from_file_location("train_example", EXAMPLE)
         ex = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(ex)
-        # the example's stages, built here without its MosaicToImage (4 s to build): the same arguments as
-        # EyeFrontEnd's
+        # the example's stages, built here without its MosaicToImage (4 s to build): its own eye arguments
         wl = torch.tensor(ex.WAVELENGTHS_NM, dtype=F64)
         display = rt.DisplayToSpectral("natural", wavelengths_nm=wl, mean_luminance_cd_m2=ex.MEAN_LUMINANCE_CD_M2)
-        eye = RandomEye(
-            wavelengths_nm=wl,
-            pixel_size_deg=ex.PIXEL_DEG,
-            pupil_diameter_mm=3.0,
-            pupil_range_mm=(2.0, 3.0),
-            defocus_range_diopters=(-0.25, 0.25),
-            astigmatism_range_um=(-0.03, 0.03),
-            coefficient_clip_sd=1.5,
-            max_defocus_diopters=1.25,
-            psf_radius_factor=4.0,
-            allow_negative_radiance=True,
-        )
+        eye = RandomEye(wavelengths_nm=wl, pixel_size_deg=ex.PIXEL_DEG, **ex.EYE_KWARGS)
         size = ex.IMAGE_PX
         mosaic = rt.ConeMosaic.generate(size_deg=0.85 * size * ex.PIXEL_DEG, seed=0)
         sampler = rt.ConeMosaicSampling(
