@@ -17,11 +17,7 @@ import torch
 import retinatorch as rt
 from _timing import best_time
 from retinatorch.optics.wavefront_optics import _padded_size, irfft2_cropped
-
-_THREADS = torch.get_num_threads()
-from tolerance import load_images  # noqa: E402 (it sets one thread for its own long runs: restored below)
-
-torch.set_num_threads(_THREADS)
+from tolerance import load_images
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -31,11 +31,9 @@ from pathlib import Path
 
 import torch
 
-torch.set_num_threads(1)
-
-import retinatorch as rt  # noqa: E402
-from _timing import best_time  # noqa: E402
-from tolerance import (  # noqa: E402
+import retinatorch as rt
+from _timing import best_time
+from tolerance import (
     IMAGE_NAMES,
     RESULTS,
     human_kwargs,

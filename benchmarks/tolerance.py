@@ -27,9 +27,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-torch.set_num_threads(1)
-
-import retinatorch as rt  # noqa: E402
+import retinatorch as rt
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
