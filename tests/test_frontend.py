@@ -130,7 +130,8 @@ class TestExtremes:
         ],
     )
     def test_finite_outputs_and_gradients(self, kw, rgb_value):
-        fe = human(image_size=32, field_of_view_deg=1.0, **kw)
+        # the default front end, as a user builds it (its rank budget: per-type ranks on the plane path)
+        fe = rt.FrontEnd.human(image_size=32, field_of_view_deg=1.0, **kw)
         for dtype in (torch.float64, torch.float32):
             m = fe.to(dtype)
             rgb = torch.full((1, 3, 32, 32), rgb_value, dtype=dtype)
