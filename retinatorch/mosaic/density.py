@@ -27,6 +27,7 @@ import torch
 
 from .. import _checks
 from ..datasets._io import read_table
+from ..units import area_magnification_mm2_per_deg2, mm_to_deg, watson_mm, watson_mm_per_deg
 
 __all__ = [
     "cone_density_per_mm2",
@@ -52,15 +53,15 @@ def _curcio():
 
 
 def retinal_eccentricity_mm(eccentricity_deg) -> np.ndarray:
-    """Watson (2014) visual-field eccentricity (deg) -> retinal eccentricity (mm), of ``|d|``, float64 NumPy."""
-    a = np.abs(np.asarray(eccentricity_deg, dtype=np.float64))
-    return 0.268 * a + 0.0003427 * a**2 - 8.3309e-6 * a**3
+    """Watson (2014) visual-field eccentricity (deg) -> retinal eccentricity (mm), of ``|d|``, float64 NumPy
+    (:func:`retinatorch.units.deg_to_mm`'s polynomial)."""
+    return watson_mm(np.abs(np.asarray(eccentricity_deg, dtype=np.float64)))
 
 
 def mm_per_deg(eccentricity_deg):
-    """Radial magnification dr_mm/dr_deg of the Watson (2014) map at an eccentricity (mm/deg)."""
-    a = np.abs(np.asarray(eccentricity_deg, dtype=np.float64))
-    return 0.268 + 2 * 0.0003427 * a - 3 * 8.3309e-6 * a**2
+    """Radial magnification dr_mm/dr_deg of the Watson (2014) map at an eccentricity (mm/deg), float64 NumPy
+    (:func:`retinatorch.units.mm_per_deg`'s polynomial)."""
+    return watson_mm_per_deg(np.abs(np.asarray(eccentricity_deg, dtype=np.float64)))
 
 
 def meridian_interpolation(table: dict, eccentricity_deg, angle_deg, eye: str, *, table_name: str) -> np.ndarray:
@@ -78,7 +79,7 @@ def meridian_interpolation(table: dict, eccentricity_deg, angle_deg, eye: str, *
     max_mm = min(float(table[name][0].max()) for name, _ in meridians)
     if np.any(ecc_mm > max_mm + 1e-12):
         raise ValueError(
-            f"eccentricity_deg must be <= {float(_mm_to_deg_np(max_mm)):.1f} deg (the {table_name} ends "
+            f"eccentricity_deg must be <= {float(mm_to_deg(float(max_mm))):.1f} deg (the {table_name} ends "
             f"at {max_mm:g} mm on one meridian), got {float(np.max(eccentricity_deg)):.3g}"
         )
     values = np.stack([np.interp(ecc_mm, *table[name]) for name, _ in meridians])  # (4, ...)
@@ -92,11 +93,6 @@ def meridian_interpolation(table: dict, eccentricity_deg, angle_deg, eye: str, *
 
 def _density_np(ecc_deg, angle_deg, eye):
     return meridian_interpolation(_curcio(), ecc_deg, angle_deg, eye, table_name="Curcio table")
-
-
-def _mm_to_deg_np(r):
-    a = np.abs(r)
-    return 3.556 * a + 0.05993 * a**2 - 0.007358 * a**3 + 0.0003027 * a**4
 
 
 def cone_density_per_mm2(eccentricity_deg, angle_deg=0.0, eye: str = "right") -> torch.Tensor:
@@ -132,10 +128,7 @@ def cone_density_per_deg2(x_deg, y_deg, eye: str = "right") -> np.ndarray:
     y = np.asarray(y_deg, dtype=np.float64)
     ecc = np.hypot(x, y)
     dens_mm2 = _density_np(ecc, visual_field_to_retinal_angle(x, y), eye)
-    radial = mm_per_deg(ecc)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        tangential = np.where(ecc > 1e-9, retinal_eccentricity_mm(ecc) / np.maximum(ecc, 1e-12), 0.268)
-    return dens_mm2 * radial * tangential
+    return dens_mm2 * area_magnification_mm2_per_deg2(ecc)
 
 
 def hex_spacing(density):

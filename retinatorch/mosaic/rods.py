@@ -95,6 +95,7 @@ import torch
 from .. import _checks, diskcache
 from ..datasets.rods import rod_density_table
 from ..memory import check_memory
+from ..units import area_magnification_mm2_per_deg2, watson_mm
 from .density import (
     hex_spacing,
     meridian_interpolation,
@@ -126,7 +127,7 @@ CONE_IS_COUNT_PER_988_UM2 = (29.0, 18.5, 8.0, 6.0, 4.0)
 #: 1 µm in the fovea", as summarised by Stockman & Sharpe's CVRL photoreceptor pages) and 2.2 µm at 15 deg
 #: (ISETBio ``s_humanRodAbsorptions``: 2.22 µm, "15 deg ecc., Curcio 1993"; 2.2 as issue #17), linear in retinal mm
 #: between them and held outside.
-ROD_IS_ECCENTRICITY_MM = (ROD_FREE_ZONE_DIAMETER_MM / 2, 0.268 * 15 + 0.0003427 * 15**2 - 8.3309e-6 * 15**3)
+ROD_IS_ECCENTRICITY_MM = (ROD_FREE_ZONE_DIAMETER_MM / 2, watson_mm(15.0))
 ROD_IS_DIAMETER_UM = (1.0, 2.2)
 #: Peak memory per lattice point of a strip (bytes; upper bound of the measured ~150 B) and per surviving point.
 LATTICE_BYTES_PER_POINT = 300
@@ -194,9 +195,7 @@ def rod_density_per_deg2(x_deg, y_deg, eye: str = "right") -> np.ndarray:
     y = np.asarray(y_deg, dtype=np.float64)
     ecc = np.hypot(x, y)
     dens = _density_mm2_np(ecc, visual_field_to_retinal_angle(x, y), eye)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        tangential = np.where(ecc > 1e-9, retinal_eccentricity_mm(ecc) / np.maximum(ecc, 1e-12), 0.268)
-    return dens * mm_per_deg(ecc) * tangential
+    return dens * area_magnification_mm2_per_deg2(ecc)
 
 
 def rod_intrusion_factor(eccentricity_deg) -> np.ndarray:
