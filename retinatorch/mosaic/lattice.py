@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from .. import _checks, diskcache
+from ..grid import pixel_centers_deg
 from ..memory import check_memory
 from .density import cone_density_per_deg2, hex_spacing, mm_per_deg
 
@@ -443,9 +444,8 @@ class ConeMosaic:
             if pixel_size_deg is None
             else _checks.check_positive_scalar(pixel_size_deg, "pixel_size_deg")
         )
-        xs = cx + (np.arange(w) - (w - 1) / 2) * pix
-        ys = cy + ((h - 1) / 2 - np.arange(h)) * pix
-        gx, gy = np.meshgrid(xs, ys)
+        xs, ys = pixel_centers_deg((h, w), pix, (cx, cy))
+        gx, gy = np.meshgrid(xs.numpy(), ys.numpy())
         _, nearest = cKDTree(self.positions_deg.numpy()).query(np.stack([gx.ravel(), gy.ravel()], 1))
         idx = torch.as_tensor(nearest, dtype=torch.long, device=v.device)
         return v[..., idx].reshape(v.shape[0], v.shape[1], h, w)

@@ -99,6 +99,7 @@ from torch import nn
 
 from .. import _checks
 from .._cache import DerivedCache, DerivedStateMixin
+from ..grid import pixel_coordinates
 from ..memory import check_memory
 from ..spectral import wavelength_weights_nm
 from ..units import deg_to_mm
@@ -568,8 +569,7 @@ class MelanopsinSampling(DerivedStateMixin, nn.Module):
         cx, cy = self.image_center_deg
         pos = self.positions_deg.detach().cpu().numpy()
         radius_px = 0.5 * self.dendritic_field_diameter_deg.detach().cpu().numpy() / a
-        col = (pos[:, 0] - cx) / a + (w - 1) / 2
-        row = (cy - pos[:, 1]) / a + (h - 1) / 2
+        row, col = pixel_coordinates(pos, (h, w), a, (cx, cy))
         eps = 1e-9
         outside = (col - radius_px < -0.5 - eps) | (col + radius_px > w - 0.5 + eps)
         outside |= (row - radius_px < -0.5 - eps) | (row + radius_px > h - 0.5 + eps)

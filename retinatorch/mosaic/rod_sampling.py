@@ -64,6 +64,7 @@ from torch import nn
 from .. import _checks, diskcache
 from .._cache import DerivedCache, DerivedStateMixin
 from ..datasets.pigments import macular_unit_density
+from ..grid import pixel_coordinates
 from ..memory import check_memory
 from ..optics.pigments import lens_transmittance
 from ..spectral import wavelength_weights_nm
@@ -379,9 +380,7 @@ class RodSampling(DerivedStateMixin, nn.Module):
         )
 
     def _pixel_coordinates(self, points_deg: torch.Tensor, h: int, w: int):
-        a = self.pixel_size_deg
-        cx, cy = self.image_center_deg
-        return (cy - points_deg[..., 1]) / a + (h - 1) / 2, (points_deg[..., 0] - cx) / a + (w - 1) / 2
+        return pixel_coordinates(points_deg, (h, w), self.pixel_size_deg, self.image_center_deg)
 
     def _check_inside(self, row, col, h, w, owner):
         if not _checks.input_checks_enabled():

@@ -48,6 +48,7 @@ from torch.autograd import forward_ad
 
 from .. import _checks, diskcache
 from .._cache import DerivedCache, DerivedStateMixin
+from ..grid import pixel_coordinates
 from ..memory import check_memory
 from ..spectral import wavelength_weights_nm
 from .csr_ops import csr_matmul
@@ -927,11 +928,7 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
         )
 
     def _pixel_coordinates(self, points_deg: torch.Tensor, h: int, w: int):
-        a = self.pixel_size_deg
-        cx, cy = self.image_center_deg
-        col = (points_deg[..., 0] - cx) / a + (w - 1) / 2
-        row = (cy - points_deg[..., 1]) / a + (h - 1) / 2
-        return row, col
+        return pixel_coordinates(points_deg, (h, w), self.pixel_size_deg, self.image_center_deg)
 
     def check_eye_positions(self, eye_positions_deg: torch.Tensor, image_size) -> None:
         """Raise the ValueError of the moving path where an eye position moves a cone's aperture off an ``(H, W)``

@@ -22,6 +22,7 @@ from torch import nn
 
 from .. import _checks, diskcache
 from .._cache import DerivedStateMixin
+from ..grid import pixel_centers_deg
 from .lattice import ConeMosaic
 
 __all__ = ["MosaicToImage", "MosaicToImageDefaults", "TO_IMAGE_ALGORITHM_VERSION"]
@@ -51,11 +52,8 @@ def _interpolation_tables(pos: np.ndarray, types: np.ndarray, mode: str, image_s
     """Corner indices ``(C, HW, 3)`` and barycentric weights ``(C, HW, 3)`` of each pixel (module docstring)."""
     from scipy.spatial import Delaunay, cKDTree
 
-    h, w = image_size
-    cx, cy = center_deg
-    xs = cx + (np.arange(w) - (w - 1) / 2) * pixel_size_deg
-    ys = cy + ((h - 1) / 2 - np.arange(h)) * pixel_size_deg
-    gx, gy = np.meshgrid(xs, ys)
+    xs, ys = pixel_centers_deg(image_size, pixel_size_deg, center_deg)
+    gx, gy = np.meshgrid(xs.numpy(), ys.numpy())
     grid = np.stack([gx.ravel(), gy.ravel()], 1)
     groups = [np.nonzero(types == c)[0] for c in range(3)] if mode == "lms" else [np.arange(len(pos))]
     idx_planes, w_planes = [], []

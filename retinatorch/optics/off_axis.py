@@ -60,6 +60,7 @@ import math
 import torch
 
 from .. import _checks
+from ..grid import pixel_centers_deg
 
 __all__ = ["cos4th_falloff"]
 
@@ -120,9 +121,7 @@ def cos4th_falloff(
     pupils = pupils.to(device="cpu", dtype=torch.float64)
     if not bool((torch.isfinite(pupils) & (pupils > 0)).all()):
         raise ValueError(f"pupil_diameter_mm must be finite and > 0 (mm), got {pupils.tolist()}")
-    f64 = dict(dtype=torch.float64)
-    x = cx + (torch.arange(w, **f64) - (w - 1) / 2) * a
-    y = cy + ((h - 1) / 2 - torch.arange(h, **f64)) * a
+    x, y = pixel_centers_deg((h, w), a, (cx, cy))
     reach = max(float(x.abs().max()), float(y.abs().max()))
     if reach >= 90.0:
         raise ValueError(

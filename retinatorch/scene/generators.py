@@ -23,6 +23,7 @@ import torch
 from .. import _checks
 from ..colorimetry import luminance_cd_m2
 from ..datasets.cie import d65
+from ..grid import pixel_centers_deg
 from ..spectral import energy_to_quanta
 
 __all__ = [
@@ -77,8 +78,7 @@ def coordinates_deg(size, pixel_size_deg: float, dtype=torch.float64) -> tuple:
     """Pixel-centre coordinates ``(x, y)``, each ``(H, W)``, in degrees from the image centre (y up)."""
     h, w = _size(size)
     px = _checks.check_positive_scalar(pixel_size_deg, "pixel_size_deg")
-    xs = (torch.arange(w, dtype=dtype) - (w - 1) / 2) * px
-    ys = ((h - 1) / 2 - torch.arange(h, dtype=dtype)) * px
+    xs, ys = pixel_centers_deg((h, w), px, dtype=dtype)
     y, x = torch.meshgrid(ys, xs, indexing="ij")
     return x, y
 
