@@ -59,6 +59,7 @@ import numpy as np
 import torch
 
 from . import _checks
+from .absorption import absorptance
 from .datasets._io import read_table
 from .datasets.pigments import lens_unit_density
 from .spectral import resample_spectra
@@ -414,9 +415,9 @@ def individual_fundamentals(
         ocular = d1 * f_age + d2  # (L,)
         mac = macular_density_cie2006(grid, defaults)
         log_a = cone_log10_absorbance(grid, shift)  # (..., 3, L)
-        absorptance = 1 - 10.0 ** (-(d_pig * s_pig)[..., None] * 10.0**log_a)
+        absorbed = absorptance((d_pig * s_pig)[..., None], 10.0**log_a)
         filt = -(d_mac * s_mac)[..., None, None] * mac - s_lens[..., None, None] * ocular
-        q = absorptance * 10.0**filt
+        q = absorbed * 10.0**filt
         q = q.expand(*batch, 3, grid.numel()) if batch else q.reshape(3, grid.numel())
         if units == "energy":
             q = q * grid

@@ -99,6 +99,7 @@ from torch import nn
 
 from .. import _checks
 from .._cache import DerivedCache, DerivedStateMixin
+from ..absorption import absorptance
 from ..grid import pixel_coordinates
 from ..memory import check_memory
 from ..spectral import wavelength_weights_nm
@@ -190,7 +191,7 @@ def melanopsin_absorbance(wavelengths_nm, lambda_max_nm=DEFAULTS.lambda_max_nm) 
 def _absorptance(absorbance: torch.Tensor, peak_absorptance: torch.Tensor) -> torch.Tensor:
     """``1 - 10^(-D S)`` with the peak optical density D set by the absorptance at λmax."""
     density = -torch.log10(1.0 - peak_absorptance)
-    return 1.0 - torch.pow(10.0, -density * absorbance)
+    return absorptance(density, absorbance)
 
 
 # ---------------------------------------------------------------------------------------------- density, placement

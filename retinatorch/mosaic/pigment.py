@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..absorption import absorptance, transmittance
 from ..datasets.pigments import cone_absorbance, macular_unit_density
 from ..observer import cone_log10_absorbance
 
@@ -108,10 +109,10 @@ def quantal_efficiency(
         od = torch.tensor(defaults.peak_optical_density, dtype=torch.float64)[types]
         if vary_outer_segment:
             od = od * outer_segment_length_um(ecc, defaults) / defaults.os_length_um[0]
-        absorptance = 1 - 10.0 ** (-od[:, None] * absorb[types])
+        absorbed = absorptance(od[:, None], absorb[types])
         mac = macular_density(ecc, defaults) if vary_macular else torch.full_like(ecc, defaults.macular_peak_density)
-        t_mac = 10.0 ** (-mac[:, None] * macular_unit_density(wl)[None, :])
-        return defaults.peak_quantal_efficiency * absorptance * t_mac
+        t_mac = transmittance(mac[:, None], macular_unit_density(wl)[None, :])
+        return defaults.peak_quantal_efficiency * absorbed * t_mac
     dev = wl.device
     peak = torch.as_tensor(
         defaults.peak_optical_density if peak_optical_density is None else peak_optical_density, dtype=torch.float64
@@ -129,9 +130,9 @@ def quantal_efficiency(
     od = peak[..., types]  # (..., N)
     if vary_outer_segment:
         od = od * (outer_segment_length_um(ecc.detach().cpu(), defaults).to(dev) / defaults.os_length_um[0])
-    absorptance = 1 - 10.0 ** (-od[..., None] * absorb)
+    absorbed = absorptance(od[..., None], absorb)
     k = defaults.macular_lorentzian_deg2
     profile = k / (ecc**2 + k) if vary_macular else torch.ones_like(ecc)
     mac = m0[..., None] * profile  # (..., N)
-    t_mac = 10.0 ** (-mac[..., None] * macular_unit_density(wl)[None, :])
-    return defaults.peak_quantal_efficiency * absorptance * t_mac
+    t_mac = transmittance(mac[..., None], macular_unit_density(wl)[None, :])
+    return defaults.peak_quantal_efficiency * absorbed * t_mac

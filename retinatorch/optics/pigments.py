@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import torch
 
+from ..absorption import transmittance
 from ..datasets.pigments import lens_unit_density, macular_unit_density
 
 __all__ = ["lens_transmittance", "macular_transmittance"]
@@ -31,10 +32,10 @@ def _density(density, like: torch.Tensor) -> torch.Tensor:
 def lens_transmittance(wavelengths_nm, density=1.0) -> torch.Tensor:
     """Lens transmittance ``(L,)`` (float64; differentiable in a tensor ``density``)."""
     unit = lens_unit_density(wavelengths_nm)
-    return 10.0 ** (-_density(density, unit) * unit)
+    return transmittance(_density(density, unit), unit)
 
 
 def macular_transmittance(wavelengths_nm, density=0.35) -> torch.Tensor:
     """Macular pigment transmittance ``(L,)`` for a peak optical density ``density`` (ISETBio default 0.35)."""
     unit = macular_unit_density(wavelengths_nm)
-    return 10.0 ** (-_density(density, unit) * unit)
+    return transmittance(_density(density, unit), unit)

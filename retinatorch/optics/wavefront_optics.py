@@ -47,6 +47,7 @@ from torch import nn
 
 from .. import _checks, diskcache
 from .._cache import DerivedCache, DerivedStateMixin
+from ..absorption import transmittance
 from ..datasets import zernike as zdata
 from ..datasets.pigments import lens_unit_density
 from ..memory import check_memory
@@ -1028,11 +1029,11 @@ class WavefrontOptics(DerivedStateMixin, nn.Module):
         """``10^(-lens_density · D(λ))`` ``(L,)`` with D the unit lens density (Stockman & Sharpe table), or the CIE
         170-1 ocular media density at ``lens_age_years``."""
         if torch.is_grad_enabled() and self.lens_density.requires_grad:
-            return 10.0 ** (-self.lens_density * self._lens_unit_density())
+            return transmittance(self.lens_density, self._lens_unit_density())
         return self._derived.get(
             "lens",
             (self.lens_density, self.wavelengths_nm),
-            lambda: 10.0 ** (-self.lens_density * self._lens_unit_density()),
+            lambda: transmittance(self.lens_density, self._lens_unit_density()),
             key=(self.lens_age_years,),
         )
 
