@@ -186,6 +186,34 @@ def check_positive_scalar(value, name: str) -> float:
     return v
 
 
+def check_bandwidth_nm(bandwidth_nm, n_wavelengths: int, what: str) -> float | None:
+    """The width Δλ (nm) that a single-wavelength grid stands for in a spectral sum :math:`\\sum f\\,\\Delta\\lambda`.
+
+    One sample has no spacing to take a width from, so a sum over it needs the band's width: ``bandwidth_nm`` is
+    required (positive, finite) when ``n_wavelengths == 1``, and refused otherwise (two or more samples take their
+    widths from their spacing). Returns it as a float, or None for a grid of two or more.
+
+    Args:
+        bandwidth_nm: the width given, nm, or None.
+        n_wavelengths: the number of wavelengths in ``wavelengths_nm``.
+        what: the sum, for the message (``"the alpha-opic sums"``).
+    """
+    if n_wavelengths == 1:
+        if bandwidth_nm is None:
+            raise ValueError(
+                f"wavelengths_nm holds a single wavelength, which gives {what} no width Δλ to integrate with: "
+                "pass bandwidth_nm=, the width in nm of the band that sample stands for (1.0 for a line whose "
+                "irradiance in W/m² is given as the spectrum), or sample two or more wavelengths"
+            )
+        return check_positive_scalar(bandwidth_nm, "bandwidth_nm")
+    if bandwidth_nm is not None:
+        raise ValueError(
+            f"bandwidth_nm is only for a single-wavelength grid: wavelengths_nm holds {n_wavelengths} wavelengths, "
+            f"whose widths come from their spacing; got bandwidth_nm={bandwidth_nm!r}"
+        )
+    return None
+
+
 def check_nonnegative_scalar(value, name: str) -> float:
     v = _real_scalar(value, name)
     if not (v >= 0) or v == float("inf"):

@@ -28,6 +28,13 @@ grid. The standard tabulates them from 380 to 780 nm and integrates over that ra
 outside it get zero sensitivity (a spectrum that extends past 780 nm adds nothing there), and a grid that
 covers only part of 380–780 nm misses what lies beyond it.
 
+A single wavelength has no spacing to give Δλ, so it needs ``bandwidth_nm=``, the width of the band the sample
+stands for: :math:`E_\alpha = E_e(\lambda_0)\, s_\alpha(\lambda_0)\, \Delta\lambda` (CIE S 026's sum over
+one band). For monochromatic radiation of irradiance :math:`E` in W/m² (a laser, a line) pass :math:`E` as the
+spectrum with ``bandwidth_nm=1.0``: :math:`E_\alpha = E\, s_\alpha(\lambda_0)`. Without it a single
+wavelength is a ``ValueError`` (it used to imply Δλ = 1 nm silently, #27 §6); with two or more wavelengths
+``bandwidth_nm`` is refused, their widths come from their spacing.
+
 Coarse grids, measured against the 1 nm sums (the 1 nm grid is exact for the table; largest relative
 difference over the five α, and the melanopic one):
 
@@ -87,7 +94,7 @@ def _spectral_dim(x: torch.Tensor, dim) -> int:
     return dim % x.ndim
 
 
-def alpha_opic_weights(wavelengths_nm, *, units: str = "quanta") -> torch.Tensor:
+def alpha_opic_weights(wavelengths_nm, *, units: str = "quanta", bandwidth_nm: float | None = None) -> torch.Tensor:
     r"""Per-wavelength factors ``w`` of the α-opic sums, :math:`E_\alpha = \sum_\lambda w_\alpha(\lambda)\,x(\lambda)`.
 
     :math:`w_\alpha(\lambda) = s_\alpha(\lambda)\,\Delta\lambda` for energy input and
@@ -97,6 +104,8 @@ def alpha_opic_weights(wavelengths_nm, *, units: str = "quanta") -> torch.Tensor
     Args:
         wavelengths_nm: ``(L,)`` strictly increasing wavelengths, nm (any range: zero weight outside 380–780 nm).
         units: ``"quanta"`` (photons/(s·m²·nm)) or ``"energy"`` (W/(m²·nm)): the units of the spectrum.
+        bandwidth_nm: Δλ of a single wavelength, nm: required when ``wavelengths_nm`` holds one wavelength,
+            refused otherwise (module docstring).
 
     Returns:
         float64 CPU tensor: nm for energy input, J·nm (J per photon times nm) for photon input, so that the sum
@@ -105,9 +114,13 @@ def alpha_opic_weights(wavelengths_nm, *, units: str = "quanta") -> torch.Tensor
     Shape:
         ``(L,)`` -> ``(L, 5)``.
 
+    Raises:
+        ValueError: unknown ``units``; ``wavelengths_nm`` not 1-D, finite and strictly increasing; a single
+            wavelength without ``bandwidth_nm``, or ``bandwidth_nm`` with two or more.
+
     Example:
-        >>> w = alpha_opic_weights(torch.tensor([490.0]), units="energy")
-        >>> w[0, 4].item()  # the melanopic peak, Δλ = 1 nm for a single wavelength
+        >>> w = alpha_opic_weights(torch.tensor([490.0]), units="energy", bandwidth_nm=1.0)
+        >>> w[0, 4].item()  # the melanopic peak, a band 1 nm wide
         1.0
     """
     _checks.check_choice(units, "units", UNITS)
@@ -116,13 +129,18 @@ def alpha_opic_weights(wavelengths_nm, *, units: str = "quanta") -> torch.Tensor
         raise TypeError(f"wavelengths_nm must hold real wavelengths in nm, got dtype {wl.dtype}")
     _checks.check_ndim(wl, "wavelengths_nm", 1, "(L,)")
     wl = wl.detach().to(device="cpu", dtype=torch.float64)
-    w = alpha_opic_action_spectra(wl) * wavelength_weights_nm(wl)[:, None]
+    s = alpha_opic_action_spectra(wl)  # validates the grid: finite, strictly increasing, not empty
+    bandwidth_nm = _checks.check_bandwidth_nm(bandwidth_nm, wl.numel(), "the alpha-opic sums")
+    widths = wavelength_weights_nm(wl) if bandwidth_nm is None else torch.full_like(wl, bandwidth_nm)
+    w = s * widths[:, None]
     if units == "quanta":
         w = w * (HC_J_NM / wl)[:, None]
     return w
 
 
-def alpha_opic_irradiance(spectrum: torch.Tensor, wavelengths_nm, *, units: str = "quanta", dim: int = -1):
+def alpha_opic_irradiance(
+    spectrum: torch.Tensor, wavelengths_nm, *, units: str = "quanta", dim: int = -1, bandwidth_nm: float | None = None
+):
     r"""α-opic irradiance (W/m²) of spectral irradiance, or α-opic radiance (W/(sr·m²)) of spectral radiance.
 
     .. math:: E_\alpha = \sum_\lambda E_e(\lambda)\, s_\alpha(\lambda)\, \Delta\lambda
@@ -136,6 +154,8 @@ def alpha_opic_irradiance(spectrum: torch.Tensor, wavelengths_nm, *, units: str 
         wavelengths_nm: ``(L,)`` strictly increasing wavelengths of ``spectrum``, nm.
         units: ``"quanta"`` or ``"energy"``: the units of ``spectrum``.
         dim: the wavelength axis of ``spectrum``.
+        bandwidth_nm: Δλ of a single wavelength, nm (a line of irradiance E W/m²: E as the spectrum and 1.0):
+            required when ``wavelengths_nm`` holds one wavelength, refused otherwise (module docstring).
 
     Returns:
         s-cone, m-cone, l-cone, rhodopic and melanopic irradiance (W/m²) or radiance (W/(sr·m²)) on a new last
@@ -147,7 +167,8 @@ def alpha_opic_irradiance(spectrum: torch.Tensor, wavelengths_nm, *, units: str 
     Raises:
         TypeError: ``spectrum`` is not a float32/float64 tensor; ``dim`` not an int.
         ValueError: unknown ``units``; ``wavelengths_nm`` not 1-D, finite and strictly increasing, or its length
-            differs from ``spectrum.shape[dim]``; ``spectrum`` holds NaN, infinite or negative values (a
+            differs from ``spectrum.shape[dim]``; a single wavelength without ``bandwidth_nm`` (no Δλ to sum
+            with), or ``bandwidth_nm`` with two or more; ``spectrum`` holds NaN, infinite or negative values (a
             difference of spectra: take the difference of their α-opic irradiances, the sums are linear).
 
     Example:
@@ -155,11 +176,14 @@ def alpha_opic_irradiance(spectrum: torch.Tensor, wavelengths_nm, *, units: str 
         >>> flat = torch.full((wl.numel(),), 0.01, dtype=torch.float64)   # 0.01 W/(m²·nm), flat
         >>> [round(v, 3) for v in alpha_opic_irradiance(flat, wl, units="energy").tolist()]
         [0.552, 1.019, 1.196, 0.971, 0.877]
+        >>> line = torch.tensor([2.0], dtype=torch.float64)   # a 490 nm line of 2 W/m²
+        >>> round(alpha_opic_irradiance(line, [490.0], units="energy", bandwidth_nm=1.0)[4].item(), 6)
+        2.0
     """
     _checks.check_choice(units, "units", UNITS)
     x = _checks.check_compute_dtype(_checks.check_tensor(spectrum, "spectrum"), "spectrum")
     d = _spectral_dim(x, dim)
-    w = alpha_opic_weights(wavelengths_nm, units=units)
+    w = alpha_opic_weights(wavelengths_nm, units=units, bandwidth_nm=bandwidth_nm)
     if x.shape[d] != w.shape[0]:
         raise ValueError(
             f"spectrum must have {w.shape[0]} samples along dim {dim} to match wavelengths_nm, "
@@ -176,7 +200,9 @@ def alpha_opic_irradiance(spectrum: torch.Tensor, wavelengths_nm, *, units: str 
     return torch.matmul(x.movedim(d, -1), w.to(dtype=x.dtype, device=x.device))
 
 
-def alpha_opic_edi_lux(spectrum: torch.Tensor, wavelengths_nm, *, units: str = "quanta", dim: int = -1):
+def alpha_opic_edi_lux(
+    spectrum: torch.Tensor, wavelengths_nm, *, units: str = "quanta", dim: int = -1, bandwidth_nm: float | None = None
+):
     r"""α-opic equivalent daylight (D65) illuminance (lux), or luminance (cd/m²) for a radiance.
 
     .. math:: E_{v,\alpha}^{D65} = E_\alpha \,/\, K_{\alpha,v}^{D65}
@@ -190,6 +216,7 @@ def alpha_opic_edi_lux(spectrum: torch.Tensor, wavelengths_nm, *, units: str = "
         wavelengths_nm: ``(L,)`` wavelengths, nm.
         units: ``"quanta"`` (photons/(s·m²·nm)) or ``"energy"`` (W/(m²·nm)).
         dim: the wavelength axis of ``spectrum``.
+        bandwidth_nm: Δλ of a single wavelength, nm, as for :func:`alpha_opic_irradiance`.
 
     Returns:
         s-cone-, m-cone-, l-cone-opic, rhodopic and melanopic EDI in lux (EDL in cd/m² for a radiance), last axis.
@@ -203,6 +230,6 @@ def alpha_opic_edi_lux(spectrum: torch.Tensor, wavelengths_nm, *, units: str = "
         >>> [round(v) for v in alpha_opic_edi_lux(flat, wl, units="energy").tolist()]
         [676, 700, 734, 670, 661]
     """
-    e = alpha_opic_irradiance(spectrum, wavelengths_nm, units=units, dim=dim)
+    e = alpha_opic_irradiance(spectrum, wavelengths_nm, units=units, dim=dim, bandwidth_nm=bandwidth_nm)
     k_w_per_lm = torch.tensor(D65_EFFICACY_MW_PER_LM, dtype=torch.float64) * 1e-3
     return e / k_w_per_lm.to(dtype=e.dtype, device=e.device)

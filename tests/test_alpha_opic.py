@@ -74,10 +74,19 @@ class TestStandardValues:
 
 class TestDefinition:
     def test_monochromatic_energy_is_the_action_spectrum(self):
-        # a single line of 1 W/(m²·nm) at 490 nm (Δλ = 1 nm for one sample): E_α = s_α(490 nm) W/m²
+        # a band 1 nm wide at 490 nm of 1 W/(m²·nm) (bandwidth_nm=1: a line of 1 W/m²): E_α = s_α(490 nm) W/m²
+        # (CIE S 026, eq. of the module docstring); 2.5 nm wide gives 2.5 times that
         table_wl, table = cie_s026.alpha_opic_table()
-        e = rt.alpha_opic_irradiance(torch.ones(1, dtype=torch.float64), torch.tensor([490.0]), units="energy")
+        one, wl = torch.ones(1, dtype=torch.float64), torch.tensor([490.0])
+        e = rt.alpha_opic_irradiance(one, wl, units="energy", bandwidth_nm=1.0)
         torch.testing.assert_close(e, table[table_wl == 490.0][0], rtol=1e-15, atol=0)
+        wide = rt.alpha_opic_irradiance(one, wl, units="energy", bandwidth_nm=2.5)
+        torch.testing.assert_close(wide, 2.5 * table[table_wl == 490.0][0], rtol=1e-15, atol=0)
+        # EDI of that line: E_α / K_α,v^D65 (Table 2's mW/lm)
+        edi = rt.alpha_opic_edi_lux(one, wl, units="energy", bandwidth_nm=1.0)
+        torch.testing.assert_close(edi, e / torch.tensor(K_STANDARD_MW_LM, dtype=torch.float64) * 1e3)
+        w = alpha_opic.alpha_opic_weights(wl, units="energy", bandwidth_nm=1.0)
+        torch.testing.assert_close(w[0], table[table_wl == 490.0][0], rtol=1e-15, atol=0)
 
     def test_energy_and_quanta_agree(self):
         g = torch.Generator().manual_seed(0)
@@ -188,6 +197,21 @@ class TestBadInput:
             rt.alpha_opic_irradiance(x, self.WL.flip(0))
         with pytest.raises(ValueError, match="finite"):
             rt.alpha_opic_irradiance(x, torch.full((31,), float("nan")))
+
+    def test_single_wavelength_needs_its_bandwidth(self):
+        # issue #27 §6: one sample has no spacing, so the sum over it had an implied Δλ of 1 nm
+        one, wl = torch.ones(1, dtype=torch.float64), torch.tensor([490.0])
+        for f in (rt.alpha_opic_irradiance, rt.alpha_opic_edi_lux):
+            with pytest.raises(ValueError, match="wavelengths_nm holds a single wavelength.*pass bandwidth_nm="):
+                f(one, wl)
+        with pytest.raises(ValueError, match="wavelengths_nm holds a single wavelength"):
+            alpha_opic.alpha_opic_weights(wl)
+        for bad, err in ((0.0, ValueError), (-1.0, ValueError), (float("nan"), ValueError), ("1 nm", TypeError)):
+            with pytest.raises(err, match="bandwidth_nm must be"):
+                rt.alpha_opic_irradiance(one, wl, bandwidth_nm=bad)
+        x = torch.ones(self.WL.numel(), dtype=torch.float64)
+        with pytest.raises(ValueError, match="bandwidth_nm is only for a single-wavelength grid.*31 wavelengths"):
+            rt.alpha_opic_irradiance(x, self.WL, bandwidth_nm=10.0)
 
     def test_spectrum_values(self):
         x = torch.ones(self.WL.numel(), dtype=torch.float64)
