@@ -271,6 +271,17 @@ class TestLeastBound:
         with pytest.raises(rt.MemoryLimitError, match=r"80% of the 10.7 GB available \(MemAvailable"):
             memory.check_memory(9 * GiB, "a request", "make it smaller")
 
+    def test_cuda_is_bound_by_its_free_memory_only(self, fake_root, monkeypatch):
+        # host limits (cgroup, rlimits) do not bound device memory: 80% of the device's 3 GiB free, else the user's
+        monkeypatch.setattr(memory.torch.cuda, "is_available", lambda: True)
+        monkeypatch.setattr(memory.torch.cuda, "mem_get_info", lambda device: (3 * GiB, 80 * GiB))
+        assert rt.memory_limit_bytes("cuda") == int(0.8 * 3 * GiB)
+        with pytest.raises(rt.MemoryLimitError, match="80% of the 3.22 GB free on the CUDA device"):
+            memory.check_memory(3 * GiB, "a request", "make it smaller", device="cuda")
+        with rt.memory_limit(GiB // 4):
+            assert rt.memory_limit_bytes("cuda") == GiB // 4
+        assert rt.memory_limit_bytes() == GiB  # the CPU: still the cgroup's
+
     def test_the_cgroup_read_again_on_each_check(self, fake_root):
         (fake_root / "sys/fs/cgroup/memory.current").write_text(f"{GiB + GiB // 2}\n")
         assert rt.memory_limit_bytes() == GiB // 2
