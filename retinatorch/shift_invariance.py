@@ -28,20 +28,25 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 
 from . import _checks
-from .frontend import FrontEnd
+
+if TYPE_CHECKING:  # annotations only: the front end imports this module to choose a zone spacing
+    from .frontend import FrontEnd
 
 __all__ = ["ZoneSpacingChoice", "auto_zone_spacing", "shift_invariance_z", "shift_invariant_field_deg"]
 
 
 def _check_pair(front_end_a, front_end_b) -> None:
     for name, fe in (("front_end_a", front_end_a), ("front_end_b", front_end_b)):
-        if not isinstance(fe, FrontEnd):
-            raise TypeError(f"{name} must be a FrontEnd, got {type(fe).__name__}")
+        if not callable(getattr(fe, "mean_excitations", None)) or getattr(fe, "sampler", None) is None:
+            raise TypeError(
+                f"{name} must be a FrontEnd (an object with mean_excitations(rgb) and a cone sampler), "
+                f"got {type(fe).__name__}"
+            )
     sa, sb = front_end_a.sampler, front_end_b.sampler
     if (
         sa.positions_deg.shape != sb.positions_deg.shape

@@ -13,8 +13,9 @@ grids may live on any device (they are small and are moved to the data).
 
 Backward compatibility: ``luminance_cd_m2``, ``radiance_to_xyz``, ``xyz_to_linear_srgb`` and
 ``radiance_to_srgb`` used to live here. They are still importable from this module (a module-level
-``__getattr__`` forwards them, on first use, to :mod:`retinatorch.colorimetry`, without a warning);
-new code imports them from :mod:`retinatorch.colorimetry`.
+``__getattr__`` forwards them, on first use, to :mod:`retinatorch.colorimetry`), with a ``DeprecationWarning``:
+the forward is this module's one import of colorimetry and goes, with the names, in 0.3. New code imports them from
+:mod:`retinatorch.colorimetry`.
 
 References:
     CIE 15:2018 Colorimetry, 4th ed., doi:10.25039/TR.015.2018.
@@ -52,8 +53,16 @@ def __getattr__(name: str):
     Lazy so that importing this module never imports the dataset loaders or colour-science.
     """
     if name in _MOVED_TO_COLORIMETRY:
-        from . import colorimetry
+        import warnings
 
+        from . import colorimetry  # the deprecated forward: the one import of colorimetry from here
+
+        warnings.warn(
+            f"retinatorch.spectral.{name} is deprecated and will be removed in 0.3: import it from "
+            f"retinatorch.colorimetry (or as rt.{name})",
+            DeprecationWarning,
+            stacklevel=2,
+        )
         return getattr(colorimetry, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
