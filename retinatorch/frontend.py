@@ -86,6 +86,10 @@ class FrontEndDefaults:
     #: the display's white (:class:`QERankChoice`): 0.1 keeps ranks 3, 3 and 2 (L, M, S) over a 4° standard mosaic
     #: at 5 ms, instead of the 6 of ``qe_rank_tolerance=1e-6``
     qe_error_budget_sd: float = 0.1
+    #: the room the retinal image extends beyond each side of the image for eye movements, as a fraction of the
+    #: image's size along that axis, when ``eye_room_deg`` is None: ISETBio pads the optical image by 1/8 of its size
+    #: on each side (``oiPadParams``: padSize = imSize/8, padValue 'mean photons')
+    eye_room_fraction: float = 0.125
 
 
 DEFAULTS = FrontEndDefaults()
@@ -324,6 +328,9 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             excitation, in Poisson standard deviations at the mosaic's mean excitation of the display's white
             (:class:`QERankChoice`): the low-rank path then uses the smallest rank within it. None (default here;
             :meth:`human` defaults to :attr:`FrontEndDefaults.qe_error_budget_sd`) or 0: the sampler's full rank.
+        eye_room_deg: how far beyond each side of the image cones may move with ``eye_positions_deg``, degrees, into
+            the image's padding (:meth:`eye_room_px`); None: :attr:`FrontEndDefaults.eye_room_fraction` (1/8, as
+            ISETBio pads the optical image) of the image's size along each axis.
 
     Shape:
         ``forward(rgb)``: ``(B, P, H, W)`` -> ``(B, N)`` excitations per integration time.
@@ -343,6 +350,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         rod_sampler: RodSampling | None = None,
         rod_photocurrent: PhotocurrentODE | None = None,
         qe_error_budget_sd: float | None = None,
+        eye_room_deg: float | None = None,
     ):
         super().__init__()
         for name, obj, cls in (
@@ -403,6 +411,11 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             None
             if qe_error_budget_sd is None
             else _checks.check_nonnegative_scalar(qe_error_budget_sd, "qe_error_budget_sd")
+        )
+        #: how far beyond each side of the image the retinal image extends for eye movements, degrees, or None for
+        #: :attr:`FrontEndDefaults.eye_room_fraction` of the image's size (:meth:`eye_room_px`)
+        self.eye_room_deg = (
+            None if eye_room_deg is None else _checks.check_nonnegative_scalar(eye_room_deg, "eye_room_deg")
         )
         if isinstance(optics, FieldOptics) and (augment is not None or rod_sampler is not None):
             raise ValueError(
@@ -696,6 +709,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         zone_region_deg=None,
         subtract_central_refraction: bool | None = None,
         qe_error_budget_sd: float | None = None,
+        eye_room_deg: float | None = None,
         params: FrontEndDefaults | None = None,
     ) -> FrontEnd:
         """A consistent standard human front end in one call.
@@ -711,7 +725,9 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         the smallest whose error bound, in Poisson SDs at the mosaic's mean excitation of the display's white,
         stays within it (:attr:`qe_rank_choice`, :class:`QERankChoice`); 0 keeps the sampler's full rank.
         ``tolerance`` and ``qe_error_budget_sd`` add: the optics' relative error and the truncation's photon-noise
-        bound.
+        bound. ``eye_room_deg`` (default: 1/8 of the image per side, as ISETBio pads) is how far cones may move off
+        the image with ``eye_positions_deg`` (:meth:`eye_room_px`), so ISETBio-like fixational paths
+        (:class:`~retinatorch.mosaic.FixationalEyeMovements`) run on the mosaic that fills the image.
         With a photocurrent stage, ``tolerance >= 2e-3`` uses one fixed exponential step per input step, and
         low-contrast videos use the linearised model where its measured error is below ``tolerance``
         (:meth:`photocurrent_path`).
@@ -977,6 +993,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             rod_sampler=rod_sampler,
             rod_photocurrent=rod_pc,
             qe_error_budget_sd=params.qe_error_budget_sd if qe_error_budget_sd is None else qe_error_budget_sd,
+            eye_room_deg=eye_room_deg,
         )
         #: with ``zone_spacing_deg="auto"``, the choice (:class:`~retinatorch.shift_invariance.ZoneSpacingChoice`:
         #: the spacing and each tried spacing's measured zoning error); else None
@@ -1165,11 +1182,14 @@ class FrontEnd(DerivedStateMixin, nn.Module):
 
         ``eye_positions_deg`` ``(B, 2)`` (x, y) degrees moves the retinal image across the cones: a cone at
         :math:`\mathbf p` sees the retinal image at :math:`\mathbf p + \mathbf e`, as the sampler's eye-movement
-        path (:meth:`~retinatorch.mosaic.ConeMosaicSampling.mean_excitations`). The shift is a multiplier on the P
-        image spectra (:func:`~retinatorch.optics.shift.shift_phase`), one complex multiply per frame and primary,
-        with gradients to the positions. ``eye_interpolation="band-limited"``, the shift theorem, is exact where the
-        pixel grid resolves the retinal image (a pixel no wider than :math:`\lambda_{min}/2p`, the Nyquist limit of
-        the pupil's cut-off: 0.23 arcmin for a 3 mm pupil at 400 nm) and rings at the sharp edges of an aliased one;
+        path (:meth:`~retinatorch.mosaic.ConeMosaicSampling.mean_excitations`). Cones may move off the image into
+        its padding, as ISETBio pads the optical image: up to :meth:`eye_room_px` beyond each side (by default 1/8 of
+        the image), where the scene is the image's mean (the optics' ``padding="mean"``) or black (``"zero"``).
+        The shift is a multiplier on the P image spectra (:func:`~retinatorch.optics.shift.shift_phase`), one complex
+        multiply per frame and primary, with gradients to the positions. ``eye_interpolation="band-limited"``, the
+        shift theorem, is exact where the pixel grid resolves the retinal image (a pixel no wider than
+        :math:`\lambda_{min}/2p`, the Nyquist limit of the pupil's cut-off: 0.23 arcmin for a 3 mm pupil at 400 nm)
+        and rings at the sharp edges of an aliased one;
         ``"linear"``, the exact Fourier form of linear interpolation, never overshoots but adds a second
         interpolation to the sampling's own (3% off the sampler's bilinear path at 0.25 arcmin, where the
         band-limited shift is within 0.25%); ``"auto"`` (default) picks band-limited where the grid resolves the
@@ -1427,6 +1447,20 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         resolved = math.radians(o.pixel_size_deg) <= lam_min_m / (2 * o.pupil_diameter_mm * 1e-3)
         return "band-limited" if resolved else "linear"
 
+    def eye_room_px(self, h: int, w: int) -> tuple:
+        """``(rows, columns)``: how far beyond each side of an ``(H, W)`` image cones may move, in pixels.
+
+        There the scene is the image's padding (the optics' ``padding``: its mean in linear intensities, ISETBio's
+        'mean photons', or black with ``"zero"``), and the retinal image is the exact blur of the padded scene.
+        ``eye_room_deg`` sets it; by default it is :attr:`FrontEndDefaults.eye_room_fraction` (1/8, as ISETBio
+        pads) of the image's size along each axis. A path that moves a cone (with its aperture) further is
+        refused with a clear error.
+        """
+        if self.eye_room_deg is not None:
+            room = self.eye_room_deg / self.optics.pixel_size_deg
+            return (room, room)
+        return (DEFAULTS.eye_room_fraction * h, DEFAULTS.eye_room_fraction * w)
+
     def _moving_excitations(self, rgb: torch.Tensor, eye_positions_deg, interpolation: str) -> torch.Tensor:
         """:meth:`mean_excitations` with eye positions ``(B, 2)``: the low-rank path on a grid padded for the
         largest shift, the shift as a phase ramp, the static sampling matrices."""
@@ -1436,7 +1470,9 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         b, _, h, w = rgb.shape
         if tuple(e.shape) != (b, 2):
             raise ValueError(f"eye_positions_deg must have shape ({b}, 2) for {b} images, got {tuple(e.shape)}")
-        self.sampler.check_eye_positions(e, (h, w))
+        self.sampler.check_eye_positions(
+            e, (h, w), room_px=self.eye_room_px(h, w), remedy="eye_room_deg= of the FrontEnd (FrontEnd.human)"
+        )
         dtype, dev = rgb.dtype, rgb.device
         e = e.to(dtype=dtype, device=dev)
         pix = self.optics.pixel_size_deg

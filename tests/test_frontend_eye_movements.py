@@ -145,3 +145,81 @@ def test_chunked_frames_equal_the_whole_batch(fe, monkeypatch):
     monkeypatch.setattr(frontend_module, "_CPU_CHUNK_BYTES", 1)
     chunked = fe.mean_excitations(rgb, eye_positions_deg=eye)
     torch.testing.assert_close(chunked, whole, rtol=1e-12, atol=0)
+
+
+# ---------------------------------------------------------------- the room beyond the image (issue #26 §4)
+# ISETBio pads the optical image by 1/8 of the image's size on each side with its mean photons (oiPadParams:
+# padSize = imSize/8, padValue 'mean photons'), so cones of a mosaic that fills the image can move into the pad.
+# Reference: the same configuration on an image that is larger by the pad, whose pad pixels are the mean (in linear
+# intensities) or black; whole-pixel shifts are exact both ways (the sampler's bilinear weights do not change).
+
+FILL = 0.75  # deg: a mosaic that fills the 0.8 deg image but for its apertures
+
+
+def _filling(size=SIZE, padding="mean", mosaic=None, **kw):
+    display = rt.DisplayToSpectral("LCD-Apple", wavelengths_nm=WL)
+    # no off-axis falloff: with it, the pad is the mean of the image after the falloff (as ISETBio's oiPadValue pads
+    # the irradiance after its cos^4 step), which a larger scene's pad pixels would not reproduce
+    optics = rt.WavefrontOptics.from_thibos(
+        3.0, wavelengths_nm=WL, pixel_size_deg=PIX, image_size=(size, size), padding=padding, off_axis_falloff=False
+    )
+    mosaic = rt.ConeMosaic.generate(size_deg=FILL, seed=4) if mosaic is None else mosaic
+    sampler = rt.ConeMosaicSampling(mosaic, wavelengths_nm=WL, pixel_size_deg=PIX, image_size=(size, size))
+    return rt.FrontEnd(display, optics, sampler, **kw)
+
+
+def _level_of(display, linear):
+    """The digital level (1, P, 1, 1) whose linear intensity is ``linear`` (1, P, 1, 1): bisection on the gamma."""
+    lo, hi = torch.zeros_like(linear), torch.ones_like(linear)
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        below = display.linear_intensities(mid) < linear
+        lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
+    return (lo + hi) / 2
+
+
+@pytest.mark.parametrize("padding", ["mean", "zero"])
+def test_cones_move_into_the_pad_as_isetbio(padding):
+    fe = _filling(padding=padding)
+    m = SIZE // 8  # the default room: 6 px = 0.1 deg on each side
+    rgb = _rgb(3, 11)
+    e = torch.tensor([[m * PIX, 0.0], [-(m - 1) * PIX, m * PIX], [0.0, -m * PIX]], dtype=torch.float64)
+    ours = fe.mean_excitations(rgb, eye_positions_deg=e)
+    big = _filling(SIZE + 2 * m, padding=padding, mosaic=fe.sampler.mosaic)
+    if padding == "mean":
+        level = _level_of(fe.display, fe.display.linear_intensities(rgb).mean(dim=(-2, -1), keepdim=True))
+    else:
+        level = torch.zeros(3, 3, 1, 1, dtype=torch.float64)
+    padded = level.expand(3, 3, SIZE + 2 * m, SIZE + 2 * m).clone()
+    padded[..., m : m + SIZE, m : m + SIZE] = rgb
+    ref = big.sampler.mean_excitations(big.retinal_image(padded), eye_positions_deg=e)
+    # the cones that read the pad are many: the check is not only of the inside
+    moved = fe.sampler.positions_deg[None] + e[:, None].float()
+    assert int((moved.abs() > SIZE * PIX / 2).any(-1).sum()) > 50
+    # exact to round-off (two FFT grids); 1e-9 leaves room for the bisection's 1e-18 level error
+    assert float(((ours - ref).abs() / ref.abs()).max()) < 1e-9
+
+
+def test_the_natural_call_takes_isetbio_fixational_paths():
+    fe = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5, display="LCD-Apple")
+    paths = rt.FixationalEyeMovements().sample(2, duration_s=0.05, generator=torch.Generator().manual_seed(1))
+    video = torch.rand(2, paths.shape[1], 3, 32, 32, generator=torch.Generator().manual_seed(2))
+    out = fe(video, eye_positions_deg=paths)
+    assert out.shape == (2, paths.shape[1], fe.sampler.n_cones) and bool(torch.isfinite(out).all())
+
+
+def test_a_path_beyond_the_room_is_refused_and_room_can_be_reserved():
+    fe = _filling()
+    rgb = _rgb(1, 3)
+    too_far = torch.tensor([[(SIZE // 8 + 3) * PIX, 0.0]], dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"off the 48x48 image and its room of 6 x 6 pixels.*eye_room_deg"):
+        fe.mean_excitations(rgb, eye_positions_deg=too_far)
+    roomy = _filling(eye_room_deg=0.2, mosaic=fe.sampler.mosaic)
+    assert roomy.eye_room_px(SIZE, SIZE) == (12.0, 12.0)
+    assert bool(torch.isfinite(roomy.mean_excitations(rgb, eye_positions_deg=too_far)).all())
+    none = _filling(eye_room_deg=0.0, mosaic=fe.sampler.mosaic)  # no room: the cones stay on the image
+    with pytest.raises(ValueError, match="off the 48x48 image"):
+        none.mean_excitations(rgb, eye_positions_deg=torch.tensor([[PIX, 0.0]], dtype=torch.float64))
+    for bad in (-0.1, float("nan"), "0.1"):
+        with pytest.raises((ValueError, TypeError), match="eye_room_deg"):
+            _filling(eye_room_deg=bad, mosaic=fe.sampler.mosaic)

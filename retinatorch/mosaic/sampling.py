@@ -930,14 +930,21 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
     def _pixel_coordinates(self, points_deg: torch.Tensor, h: int, w: int):
         return pixel_coordinates(points_deg, (h, w), self.pixel_size_deg, self.image_center_deg)
 
-    def check_eye_positions(self, eye_positions_deg: torch.Tensor, image_size) -> None:
+    def check_eye_positions(
+        self, eye_positions_deg: torch.Tensor, image_size, *, room_px=(0.0, 0.0), remedy: str | None = None
+    ) -> None:
         """Raise the ValueError of the moving path where an eye position moves a cone's aperture off an ``(H, W)``
-        image (a data-dependent check: skipped with the input checks off, :func:`retinatorch.set_input_checks`).
+        image and the room around it (a data-dependent check: skipped with the input checks off,
+        :func:`retinatorch.set_input_checks`).
 
         Args:
             eye_positions_deg: ``(..., 2)`` eye positions (x, y), degrees: a cone at ``p`` samples the image at
                 ``p + e``.
             image_size: ``(H, W)``.
+            room_px: ``(rows, columns)`` beyond each side of the image where the caller's retinal image is also
+                defined (a padded one, as :meth:`retinatorch.FrontEnd.eye_room_px`); 0 for this sampler's own path,
+                which reads the given image only.
+            remedy: what the message names to enlarge the room, if anything can.
         """
         h, w = image_size
         if not _checks.input_checks_enabled():
@@ -951,20 +958,22 @@ class ConeMosaicSampling(DerivedStateMixin, nn.Module):
         corners_row = torch.stack([row.min() - e[:, 1].max() / a, row.max() - e[:, 1].min() / a])
         corners_col = torch.stack([col.min() + e[:, 0].min() / a, col.max() + e[:, 0].max() / a])
         eps = 1e-9
+        mr, mc = (float(v) for v in room_px)
         if bool(
-            corners_row[0] < -eps
-            or corners_row[1] > h - 1 + eps
-            or corners_col[0] < -eps
-            or corners_col[1] > w - 1 + eps
+            corners_row[0] < -mr - eps
+            or corners_row[1] > h - 1 + mr + eps
+            or corners_col[0] < -mc - eps
+            or corners_col[1] > w - 1 + mc + eps
         ):
-            ext_x, ext_y = (w - 1) * a / 2, (h - 1) * a / 2
+            ext_x, ext_y = (w - 1 + 2 * mc) * a / 2, (h - 1 + 2 * mr) * a / 2
+            room = f" and its room of {mr:.4g} x {mc:.4g} pixels (rows x columns) on each side" if mr or mc else ""
             raise ValueError(
                 f"eye positions up to x in [{float(e[:, 0].min()):.4g}, {float(e[:, 0].max()):.4g}], y in "
                 f"[{float(e[:, 1].min()):.4g}, {float(e[:, 1].max()):.4g}] deg move cones (with their apertures) off "
-                f"the {h}x{w} image, whose pixel centres span x in [{self.image_center_deg[0] - ext_x:.4g}, "
+                f"the {h}x{w} image{room}, which span x in [{self.image_center_deg[0] - ext_x:.4g}, "
                 f"{self.image_center_deg[0] + ext_x:.4g}] and y in [{self.image_center_deg[1] - ext_y:.4g}, "
-                f"{self.image_center_deg[1] + ext_y:.4g}] deg: use a larger image, a smaller mosaic or smaller eye "
-                "movements"
+                f"{self.image_center_deg[1] + ext_y:.4g}] deg (pixel centres): use a larger image, a smaller mosaic, "
+                "smaller eye movements" + (f" or more room ({remedy})" if remedy else "")
             )
 
     def _check_inside(self, row, col, h, w):
