@@ -1,13 +1,17 @@
 """The on-disk cache of deterministic derived tensors (issue #15: construction in well under a second).
 
 References: the same computation with the cache off (results must be identical, bit for bit); the files it
-writes (a corrupt one must be recomputed, an unsafe folder must not be used).
+writes (a corrupt one must be recomputed, an unsafe folder must not be used). Issue #27 §1: a file that fails
+verification (flipped bytes, truncated, re-saved with other values, another user's, a link) is moved aside, named
+in one CacheIntegrityWarning, and recomputed; two processes can fill one cache at once.
 """
 
 import math
 import os
 
+import numpy as np
 import pytest
+import scipy
 import torch
 
 import retinatorch as rt
@@ -70,7 +74,8 @@ def test_corrupt_files_are_recomputed(cache):
     a = rt.ConeMosaic.generate(size_deg=0.2, seed=1)
     (path,) = cache.glob("mosaic-*.pt")
     path.write_bytes(path.read_bytes()[:100])  # truncated
-    b = rt.ConeMosaic.generate(size_deg=0.2, seed=1)
+    with pytest.warns(diskcache.CacheIntegrityWarning, match=path.name):
+        b = rt.ConeMosaic.generate(size_deg=0.2, seed=1)
     assert torch.equal(a.positions_deg, b.positions_deg)
     assert torch.load(path, weights_only=True)["positions_deg"].shape == a.positions_deg.shape  # rewritten whole
 
@@ -99,6 +104,15 @@ def test_keys_follow_the_inputs_and_the_version(monkeypatch):
     assert k != diskcache.key_of("x", {"a": torch.ones(3), "b": math.nextafter(0.1, 1.0)})  # one ulp
     assert k != diskcache.key_of("x", {"a": torch.ones(3, dtype=torch.float64), "b": 0.1})
     assert k != diskcache.key_of("y", {"a": torch.ones(3), "b": 0.1})
+    env = diskcache.key_environment()
+    assert env["retinatorch"] == rt.__version__ and env["torch"] == str(torch.__version__)
+    assert env["numpy"] == np.__version__ and env["scipy"] == scipy.__version__
+    for library in ("numpy", "scipy", "torch"):  # another NumPy, SciPy or torch: another key
+        other = tuple((name, v + "-other" if name == library else v) for name, v in diskcache._library_versions())
+        with monkeypatch.context() as m:
+            m.setattr(diskcache, "_library_versions", lambda other=other: other)
+            assert k != diskcache.key_of("x", {"a": torch.ones(3), "b": 0.1}), library
+    assert k == diskcache.key_of("x", {"a": torch.ones(3), "b": 0.1})
     monkeypatch.setattr(diskcache, "__version__", "0.0.0-other")  # another release: another key
     assert k != diskcache.key_of("x", {"a": torch.ones(3), "b": 0.1})
 
@@ -127,11 +141,14 @@ def test_readable_but_wrong_files_are_recomputed(cache):
     data_a, data_b = pa.read_bytes(), pb.read_bytes()
     pa.write_bytes(data_b)
     pb.write_bytes(data_a)  # swapped
-    assert torch.equal(rt.ConeMosaic.generate(size_deg=0.2, seed=5).positions_deg, a.positions_deg)
-    assert torch.equal(rt.ConeMosaic.generate(size_deg=0.2, seed=6).positions_deg, b.positions_deg)
+    with pytest.warns(diskcache.CacheIntegrityWarning, match="another entry"):
+        assert torch.equal(rt.ConeMosaic.generate(size_deg=0.2, seed=5).positions_deg, a.positions_deg)
+    with pytest.warns(diskcache.CacheIntegrityWarning, match="another entry"):
+        assert torch.equal(rt.ConeMosaic.generate(size_deg=0.2, seed=6).positions_deg, b.positions_deg)
     for p in cache.glob("mosaic-*.pt"):
         torch.save({}, p)  # emptied
-    assert torch.equal(rt.ConeMosaic.generate(size_deg=0.2, seed=5).positions_deg, a.positions_deg)
+    with pytest.warns(diskcache.CacheIntegrityWarning, match="no content digest"):
+        assert torch.equal(rt.ConeMosaic.generate(size_deg=0.2, seed=5).positions_deg, a.positions_deg)
 
 
 def test_mosaic_to_image_tables_are_cached(cache, monkeypatch):
@@ -149,3 +166,261 @@ def test_mosaic_to_image_tables_are_cached(cache, monkeypatch):
         rt.MosaicToImage(m, 24, mode="single")
     with pytest.raises(AssertionError, match="recomputed"):
         rt.MosaicToImage(m, 24, pixel_size_deg=0.01)
+
+
+# ---------------------------------------------------------------- verification on load (issue #27 §1)
+#
+# The reference for every case below is the same computation with nothing cached (a fresh build): a file that
+# fails verification must be moved aside into corrupt/, named in exactly one CacheIntegrityWarning, and recomputed;
+# the value returned must equal the fresh build bit for bit, and the rewritten entry must then be read back without
+# a build or a warning.
+
+KIND = "verify"
+INPUTS = {"case": 1}
+#: A small WavefrontOptics (two wavelengths, 2 arcmin pixels, 15 x 15 PSFs): about 0.2 s a build
+SMALL_OPTICS = dict(
+    wavelengths_nm=torch.tensor([500.0, 600.0]), pixel_size_deg=1 / 30, psf_radius_factor=8.0, max_fine_samples=256
+)
+
+
+def _truth() -> dict:
+    g = torch.Generator().manual_seed(27)
+    return {"x": torch.randn(16, generator=g, dtype=torch.float64), "n": torch.arange(5)}
+
+
+class _Counting:
+    """A build that counts its calls."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def __call__(self):
+        self.calls += 1
+        return _truth()
+
+
+def _equal(a: dict, b: dict) -> bool:
+    return set(a) == set(b) and all(a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]) for k in a)
+
+
+def _entry(cache):
+    """Store the small entry and return its path and bytes."""
+    diskcache.cached(KIND, INPUTS, _truth)
+    (path,) = cache.glob(f"{KIND}-*.pt")
+    return path, path.read_bytes()
+
+
+def _load_checked(cache, path):
+    """``cached`` once, returning (value, builds, integrity warnings)."""
+    import warnings
+
+    build = _Counting()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        value = diskcache.cached(KIND, INPUTS, build)
+    found = [w for w in caught if issubclass(w.category, diskcache.CacheIntegrityWarning)]
+    return value, build.calls, found
+
+
+def _assert_detected(cache, path, value, calls, found):
+    assert _equal(value, _truth())
+    assert calls == 1, "a damaged entry must be recomputed"
+    assert len(found) == 1 and path.name in str(found[0].message), [str(w.message) for w in found]
+    assert (cache / "corrupt" / f"{path.name}.corrupt").is_file(), "the damaged file must be moved aside"
+    again, calls, found = _load_checked(cache, path)  # the recomputed entry is stored whole and verifies
+    assert _equal(again, _truth()) and calls == 0 and not found
+
+
+def test_entries_record_kind_key_names_and_digest(cache):
+    path, _ = _entry(cache)
+    stored = torch.load(path, weights_only=True)
+    key = diskcache.key_of(KIND, INPUTS)
+    assert path.name == f"{KIND}-{key}.pt"
+    assert stored["__kind__"] == KIND and stored["__key__"] == key and stored["__names__"] == ["n", "x"]
+    assert stored["__format__"] == diskcache.ENTRY_FORMAT and len(stored["__digest__"]) == 64
+    assert stored["__environment__"]["retinatorch"] == rt.__version__
+    assert _equal({k: stored[k] for k in ("n", "x")}, _truth())
+    with pytest.raises(ValueError, match="reserved"):
+        diskcache.cached(KIND, {"case": 2}, lambda: {"__key__": torch.ones(1)})
+
+
+def test_byte_flips_are_detected_or_change_nothing(cache):
+    # every byte of the file, one bit flipped at a time: either the flip is detected (moved aside, one warning,
+    # recomputed), or what is read is bit for bit the stored entry (a flip in the zip's padding or its
+    # serialisation id changes no tensor). Every flip inside a tensor's bytes must be detected.
+    path, data = _entry(cache)
+    x_bytes = _truth()["x"].numpy().tobytes()
+    start = data.find(x_bytes)
+    assert start > 0 and data.find(x_bytes, start + 1) == -1
+    in_tensor = range(start, start + len(x_bytes))
+    detected = 0
+    for pos in sorted(set(range(0, len(data), 23)) | set(range(start, start + len(x_bytes), 5))):
+        flipped = bytearray(data)
+        flipped[pos] ^= 1 << (pos % 8)
+        path.write_bytes(bytes(flipped))
+        value, calls, found = _load_checked(cache, path)
+        assert _equal(value, _truth()), pos
+        assert (calls, len(found)) in ((0, 0), (1, 1)), (pos, calls, len(found))
+        assert calls == 1 or pos not in in_tensor, f"a flip at byte {pos}, inside the tensor, was not detected"
+        if calls:
+            detected += 1
+            assert (cache / "corrupt" / f"{path.name}.corrupt").read_bytes() == bytes(flipped)
+            assert path.read_bytes() != bytes(flipped)  # replaced by the recomputed entry
+        path.write_bytes(data)
+    assert detected >= len(range(start, start + len(x_bytes), 5))
+    # the damage of issue #27: four bytes written into the tensor
+    damaged = bytearray(data)
+    damaged[start + 4 : start + 8] = b"\xff\xff\xff\xff"  # the high half of the first float64: a NaN
+    path.write_bytes(bytes(damaged))
+    _assert_detected(cache, path, *_load_checked(cache, path))
+
+
+@pytest.mark.parametrize("keep", [0, 1, 30, 0.5, -1])
+def test_truncated_files_are_detected(cache, keep):
+    path, data = _entry(cache)
+    n = int(len(data) * keep) if isinstance(keep, float) else (keep if keep >= 0 else len(data) + keep)
+    path.write_bytes(data[:n])
+    _assert_detected(cache, path, *_load_checked(cache, path))
+
+
+def test_resaved_entries_are_detected(cache):
+    # issue #27: tensors re-saved x2 under the same file name gave doubled excitations. A re-save that keeps the
+    # records fails the digest; one without them (a plain torch.save) holds no digest
+    path, _ = _entry(cache)
+    stored = torch.load(path, weights_only=True)
+    torch.save({k: (v * 2 if k in ("n", "x") else v) for k, v in stored.items()}, path)
+    _assert_detected(cache, path, *_load_checked(cache, path))
+    torch.save({k: 2 * v for k, v in _truth().items()}, path)
+    _assert_detected(cache, path, *_load_checked(cache, path))
+    stored = torch.load(path, weights_only=True)  # the whole entry, the dtype changed: caught by the digest
+    torch.save(dict(stored, x=stored["x"].float()), path)
+    _assert_detected(cache, path, *_load_checked(cache, path))
+
+
+def test_files_others_could_write_are_not_read(cache):
+    path, data = _entry(cache)
+    os.chmod(path, 0o666)  # writable by others
+    _assert_detected(cache, path, *_load_checked(cache, path))
+    target = cache.parent / "elsewhere.pt"
+    target.write_bytes(path.read_bytes())
+    path.unlink()
+    os.symlink(target, path)  # a symbolic link (to a sound entry) is not followed
+    _assert_detected(cache, path, *_load_checked(cache, path))
+    assert target.read_bytes() == data or target.stat().st_size > 0  # the link's target is left alone
+    assert (cache / "corrupt" / f"{path.name}.corrupt").is_symlink()
+
+
+@pytest.mark.skipif(not hasattr(os, "chown") or not hasattr(os, "getuid"), reason="needs POSIX owners")
+def test_files_of_another_user_are_not_read(cache):
+    path, _ = _entry(cache)
+    try:
+        os.chown(path, 65534, 65534)  # nobody; only root may do this
+    except (PermissionError, OSError) as e:
+        pytest.skip(f"cannot chown a file here: {e}")
+    if os.stat(path).st_uid == os.getuid():
+        pytest.skip("chown had no effect")
+    value, calls, found = _load_checked(cache, path)
+    assert "owned by uid 65534" in str(found[0].message)
+    _assert_detected(cache, path, value, calls, found)
+
+
+@pytest.mark.parametrize("kind", ["psf", "qe", "csr"])
+def test_tables_resaved_doubled_do_not_double_the_result(cache, kind):
+    # issue #27: a PSF, quantal-efficiency or sampling table re-saved x2 under its own file name doubled the
+    # excitations. The reference: the same layers with the cache off.
+    wl = torch.tensor([450.0, 550.0, 650.0])
+    if kind == "psf":
+        make = lambda: rt.WavefrontOptics(**SMALL_OPTICS).psf()  # noqa: E731
+    else:
+        m = rt.ConeMosaic.generate(size_deg=0.2, seed=0)
+        x = torch.rand(1, 3, 16, 16, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 1e17
+        make = lambda: rt.ConeMosaicSampling(m, wavelengths_nm=wl, pixel_size_deg=1 / 60, image_size=(16, 16))(x)  # noqa: E731
+    ref = make()
+    (path,) = cache.glob(f"{kind}-*.pt")
+    stored = torch.load(path, weights_only=True)
+    doubled = {k: v * 2 if isinstance(v, torch.Tensor) and v.is_floating_point() else v for k, v in stored.items()}
+    torch.save(doubled, path)
+    with pytest.warns(diskcache.CacheIntegrityWarning, match=path.name):
+        again = make()
+    assert torch.equal(again, ref)
+    diskcache.set_disk_cache_enabled(False)
+    assert torch.equal(make(), ref)
+
+
+def _fill(folder: str, order: list, barrier, results) -> None:
+    """One process of test_two_processes_fill_one_cache: fill the cache in ``order`` and report what it got."""
+    import warnings
+
+    os.environ["RETINATORCH_CACHE_DIR"] = folder
+    diskcache.set_disk_cache_enabled(True)
+    barrier.wait()
+    ok = True
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for i in order:
+            v = diskcache.cached(
+                "race", {"i": i}, lambda i=i: {"x": torch.full((256,), float(i)), "n": torch.arange(i)}
+            )
+            ok &= torch.equal(v["x"], torch.full((256,), float(i))) and torch.equal(v["n"], torch.arange(i))
+    results.put((ok, len(caught)))
+
+
+def test_two_processes_fill_one_cache(cache):
+    # two processes fill the same keys at once (in opposite orders, so they both build and write most of them):
+    # each gets the right values, neither sees a damaged file, and every entry verifies afterwards
+    import multiprocessing
+
+    try:
+        ctx = multiprocessing.get_context("fork")  # the children share the imported modules: no import cost
+    except ValueError:
+        pytest.skip("needs the fork start method")
+    n = 40
+    barrier, results = ctx.Barrier(2), ctx.Queue()
+    orders = [list(range(n)), list(range(n))[::-1]]
+    procs = [ctx.Process(target=_fill, args=(str(cache.parent), o, barrier, results)) for o in orders]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+    assert [p.exitcode for p in procs] == [0, 0]
+    assert [results.get(timeout=5) for _ in procs] == [(True, 0), (True, 0)]
+    assert len(list(cache.glob("race-*.pt"))) == n and not list(cache.glob(".*.tmp"))
+    assert not (cache / "corrupt").exists()
+    for i in range(n):
+        v = diskcache.cached("race", {"i": i}, _fail)
+        assert torch.equal(v["x"], torch.full((256,), float(i))) and torch.equal(v["n"], torch.arange(i))
+
+
+def test_damaged_cached_psf_gives_no_nan(cache):
+    # issue #27: four bytes written into a cached psf-*.pt made every later process return NaN. End to end: a
+    # WavefrontOptics built on the damaged entry gives the PSF and retinal image of a build with no cache
+    kw = SMALL_OPTICS
+    x = torch.rand(1, 2, 24, 24, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    rt.WavefrontOptics(**kw).psf()
+    (path,) = cache.glob("psf-*.pt")
+    data = bytearray(path.read_bytes())
+    psf = torch.load(path, weights_only=True)["psf"]
+    start = data.find(psf.numpy().tobytes()[:64])
+    assert start > 0
+    mid = start + 8 * (psf.numel() // 2)
+    data[mid + 4 : mid + 8] = b"\xff\xff\xff\xff"  # a NaN in the middle of the PSFs
+    path.write_bytes(bytes(data))
+    with pytest.warns(diskcache.CacheIntegrityWarning, match=path.name) as record:
+        optics = rt.WavefrontOptics(**kw)
+        got_psf, got = optics.psf(), optics(x)
+    assert len([w for w in record if issubclass(w.category, diskcache.CacheIntegrityWarning)]) == 1
+    diskcache.set_disk_cache_enabled(False)
+    fresh = rt.WavefrontOptics(**kw)
+    assert bool(torch.isfinite(got).all()) and torch.equal(got_psf, fresh.psf()) and torch.equal(got, fresh(x))
+    assert (cache / "corrupt" / f"{path.name}.corrupt").is_file()
+
+
+def test_pruning_removes_files_moved_aside_first(cache, monkeypatch):
+    path, data = _entry(cache)
+    path.write_bytes(data[:-1])
+    _load_checked(cache, path)
+    aside = cache / "corrupt" / f"{path.name}.corrupt"
+    assert aside.is_file()
+    monkeypatch.setattr(diskcache, "MAX_BYTES", 2 * len(data) + 16)  # room for two entries
+    diskcache.cached(KIND, {"case": 3}, _truth)  # writing an entry prunes: the file moved aside goes first
+    assert not aside.exists() and path.exists()

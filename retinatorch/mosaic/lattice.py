@@ -65,7 +65,8 @@ DEFAULTS = ConeMosaicDefaults()
 #: Peak memory of :meth:`ConeMosaic.generate` per lattice point and per kept cone (bytes; upper bounds of
 #: tracemalloc peaks on 2x2..20x4 deg mosaics at 0..15 deg, whose measured costs were <= 84 and <= 373 B).
 LATTICE_BYTES_PER_POINT = 150
-#: The version of the generation algorithm, part of the on-disk cache key: bump it when a seed's mosaic changes.
+#: The version of the generation algorithm, part of the on-disk cache key (:mod:`retinatorch.diskcache`): bump it,
+#: and the release version with it, when a seed's mosaic changes.
 MOSAIC_ALGORITHM_VERSION = 1
 #: The largest eccentricity of a mosaic centre (deg): the density model's range (Curcio et al. 1990 to ~100 deg).
 MAX_ECCENTRICITY_DEG = 100.0

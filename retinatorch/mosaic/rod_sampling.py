@@ -119,7 +119,8 @@ class RodSamplingDefaults:
 DEFAULTS = RodSamplingDefaults()
 #: Peak memory per aperture sample point of the points and the sparse matrix (bytes; as the cones' sampler).
 SAMPLING_BYTES_PER_POINT = 600
-#: Version of the rod aperture points and sampling matrices, part of the on-disk cache key.
+#: Version of the rod aperture points and sampling matrices, part of the on-disk cache key
+#: (:mod:`retinatorch.diskcache`): bump it, and the release version with it, when they change.
 ROD_SAMPLING_ALGORITHM_VERSION = 1
 
 

@@ -133,7 +133,8 @@ LATTICE_BYTES_PER_POINT = 300
 ROD_BYTES = 120
 #: Lattice points per strip (bounds the transient memory).
 STRIP_POINTS = 1_000_000
-#: The version of the generation algorithm, part of the on-disk cache key.
+#: The version of the generation algorithm, part of the on-disk cache key (:mod:`retinatorch.diskcache`): bump it,
+#: and the release version with it, when a seed's rod mosaic changes.
 ROD_ALGORITHM_VERSION = 2
 
 _GOLDEN = 0.61803398874989484820  # 1/φ: the golden-ratio (Kronecker) sequence

@@ -91,7 +91,8 @@ NOISE = ("none", "poisson", "gaussian")
 #: Peak memory per aperture sample point of building the points and the sparse sampling matrices (bytes; an
 #: upper bound of the measured 420-450 B, 20,000 cones at 0.24-0.6 arcmin pixels).
 SAMPLING_BYTES_PER_POINT = 600
-#: The version of the aperture points and sampling matrices, part of the on-disk cache key.
+#: The version of the aperture points, sampling matrices and low-rank quantal efficiencies, part of the on-disk
+#: cache key (:mod:`retinatorch.diskcache`): bump it, and the release version with it, when they change.
 SAMPLING_ALGORITHM_VERSION = 1
 PIGMENT = ConePigmentDefaults()
 #: The pigment quantities a sampler can hold per observer and learn (``learnable=``).

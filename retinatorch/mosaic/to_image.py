@@ -26,7 +26,8 @@ from .lattice import ConeMosaic
 
 __all__ = ["MosaicToImage", "MosaicToImageDefaults", "TO_IMAGE_ALGORITHM_VERSION"]
 
-#: Bumped when the interpolation tables change, so cached tables (:mod:`retinatorch.diskcache`) are rebuilt.
+#: The version of the interpolation tables, part of the on-disk cache key (:mod:`retinatorch.diskcache`): bumped,
+#: and the release version with it, when the tables change, so cached tables are rebuilt.
 TO_IMAGE_ALGORITHM_VERSION = 1
 
 

@@ -105,7 +105,8 @@ FINE_PSF_BYTES_PER_SAMPLE = 100
 #: Peak memory of :meth:`WavefrontOptics.forward` in elements of the input's dtype per padded FFT sample and
 #: band (the padded input, its spectrum, the product, the inverse and the scaled output).
 FORWARD_ELEMENTS_PER_SAMPLE = 6
-#: The version of the PSF computation, part of the on-disk cache key: bump it when the PSFs change.
+#: The version of the PSF computation, part of the on-disk cache key (:mod:`retinatorch.diskcache`): bump it, and
+#: the release version with it, when the PSFs change.
 PSF_ALGORITHM_VERSION = 1
 
 
