@@ -20,6 +20,7 @@ from . import memory
 
 # The on-disk cache of deterministic derived tables (mosaics, PSFs, sampling matrices)
 from . import diskcache
+from .diskcache import CacheIntegrityWarning
 from .memory import MemoryLimitError, memory_limit, memory_limit_bytes, reset_memory_limit, set_memory_limit_bytes
 
 # Spectral core and colorimetry
@@ -93,6 +94,7 @@ __all__ = [
     "clear_derived_state",
     "memory",
     "diskcache",
+    "CacheIntegrityWarning",
     "MemoryLimitError",
     "memory_limit",
     "memory_limit_bytes",

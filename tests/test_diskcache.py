@@ -302,11 +302,12 @@ def test_files_others_could_write_are_not_read(cache):
     os.chmod(path, 0o666)  # writable by others
     _assert_detected(cache, path, *_load_checked(cache, path))
     target = cache.parent / "elsewhere.pt"
-    target.write_bytes(path.read_bytes())
+    sound = path.read_bytes()
+    target.write_bytes(sound)
     path.unlink()
     os.symlink(target, path)  # a symbolic link (to a sound entry) is not followed
     _assert_detected(cache, path, *_load_checked(cache, path))
-    assert target.read_bytes() == data or target.stat().st_size > 0  # the link's target is left alone
+    assert target.read_bytes() == sound  # the link's target is left alone
     assert (cache / "corrupt" / f"{path.name}.corrupt").is_symlink()
 
 
@@ -347,27 +348,33 @@ def test_tables_resaved_doubled_do_not_double_the_result(cache, kind):
     assert torch.equal(make(), ref)
 
 
-def _fill(folder: str, order: list, barrier, results) -> None:
-    """One process of test_two_processes_fill_one_cache: fill the cache in ``order`` and report what it got."""
+def _race_entry(i: int) -> dict:
+    return {"x": torch.full((256,), float(i)), "n": torch.arange(i)}
+
+
+def _fill(folder: str, n: int, barrier, results) -> None:
+    """One process of test_two_processes_fill_one_cache: fill the cache with entries 0..n-1, then read them back in
+    reverse; report whether every value was right, the warnings seen and the builds of the second pass."""
     import warnings
 
     os.environ["RETINATORCH_CACHE_DIR"] = folder
     diskcache.set_disk_cache_enabled(True)
     barrier.wait()
-    ok = True
+    ok, rebuilt = True, []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        for i in order:
-            v = diskcache.cached(
-                "race", {"i": i}, lambda i=i: {"x": torch.full((256,), float(i)), "n": torch.arange(i)}
-            )
-            ok &= torch.equal(v["x"], torch.full((256,), float(i))) and torch.equal(v["n"], torch.arange(i))
-    results.put((ok, len(caught)))
+        for i in range(n):
+            v = diskcache.cached("race", {"i": i}, lambda i=i: _race_entry(i))
+            ok &= _equal(v, _race_entry(i))
+        for i in reversed(range(n)):  # every entry is stored by now, by this process or the other
+            v = diskcache.cached("race", {"i": i}, lambda i=i: rebuilt.append(i) or _race_entry(i))
+            ok &= _equal(v, _race_entry(i))
+    results.put((ok, [str(w.message) for w in caught], rebuilt))
 
 
 def test_two_processes_fill_one_cache(cache):
-    # two processes fill the same keys at once (in opposite orders, so they both build and write most of them):
-    # each gets the right values, neither sees a damaged file, and every entry verifies afterwards
+    # two processes fill the same keys at once, in the same order, so that they build and write the same entries at
+    # the same time: each gets the right values, neither sees a damaged file, and every entry verifies afterwards
     import multiprocessing
 
     try:
@@ -376,19 +383,18 @@ def test_two_processes_fill_one_cache(cache):
         pytest.skip("needs the fork start method")
     n = 40
     barrier, results = ctx.Barrier(2), ctx.Queue()
-    orders = [list(range(n)), list(range(n))[::-1]]
-    procs = [ctx.Process(target=_fill, args=(str(cache.parent), o, barrier, results)) for o in orders]
+    procs = [ctx.Process(target=_fill, args=(str(cache.parent), n, barrier, results)) for _ in range(2)]
     for p in procs:
         p.start()
+    got = [results.get(timeout=60) for _ in procs]
     for p in procs:
-        p.join(60)
+        p.join(10)
     assert [p.exitcode for p in procs] == [0, 0]
-    assert [results.get(timeout=5) for _ in procs] == [(True, 0), (True, 0)]
+    assert got == [(True, [], []), (True, [], [])]
     assert len(list(cache.glob("race-*.pt"))) == n and not list(cache.glob(".*.tmp"))
     assert not (cache / "corrupt").exists()
     for i in range(n):
-        v = diskcache.cached("race", {"i": i}, _fail)
-        assert torch.equal(v["x"], torch.full((256,), float(i))) and torch.equal(v["n"], torch.arange(i))
+        assert _equal(diskcache.cached("race", {"i": i}, _fail), _race_entry(i))
 
 
 def test_damaged_cached_psf_gives_no_nan(cache):
