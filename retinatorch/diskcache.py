@@ -6,8 +6,8 @@ What is cached, each keyed on every input it depends on (hashed, tensor values i
 - :meth:`ConeMosaic.generate` and :meth:`RodMosaic.generate` results (positions, types, apertures), by all their
   arguments and the seed;
 - :class:`WavefrontOptics` pixel-grid PSFs, by its configuration, wavelengths and coefficients;
-- :class:`ConeMosaicSampling` and :class:`RodSampling` aperture points, sparse sampling matrices and low-rank
-  quantal efficiencies, by the mosaic's tensors, the pixel grid and the sampling settings;
+- :class:`ConeMosaicSampling` and :class:`RodSampling` aperture points and sparse sampling matrices, and the cones'
+  low-rank quantal efficiencies, by the mosaic's tensors, the pixel grid and the sampling settings;
 - :class:`MosaicToImage` interpolation tables, and colour-science's tables (by colour-science's version).
 
 The key. An entry's key is the SHA-256 of its kind, its inputs and :func:`key_environment`: the entry format
@@ -28,8 +28,10 @@ code); and its kind, key, names and digest must match, the digest recomputed fro
 failing any of these (damaged bytes, truncated, another entry's file under this name, tensors re-saved with other
 values, a plain ``torch.save`` without the digest record, another user's file) is not used: it is moved aside into
 the ``corrupt/`` subfolder (as ``<name>.corrupt``), one :class:`CacheIntegrityWarning` names it, and the entry is
-recomputed and stored afresh. The digest detects damage and stale or mixed-up files; it is not a signature: the
-folder's owner is trusted, and the folder itself is refused where another user could write into it.
+recomputed and stored afresh. What is verified is what is read: a damaged byte that no tensor or record is read
+from (the zip's alignment padding, torch's serialisation id) changes nothing returned and is not reported. The
+digest detects damage and stale or mixed-up files; it is not a signature: the folder's owner is trusted, and the
+folder itself is refused where another user could write into it.
 
 Where: ``$RETINATORCH_CACHE_DIR/derived``, else ``$XDG_CACHE_HOME/retinatorch/derived``, else
 ``~/.cache/retinatorch/derived`` (:func:`retinatorch.photocurrent.native.kernel_cache_dir`), created with mode
