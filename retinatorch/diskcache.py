@@ -20,18 +20,19 @@ version, a public constant of the module that computes it (``MOSAIC_ALGORITHM_VE
 between releases miss the old entries) and the release version is bumped with it; a release whose cached
 algorithms changed always carries a new ``__version__``, so no entry outlives the code that computed it.
 
-The entries. Each file ``<kind>-<key>.pt`` holds the tensors, the kind and key it was stored under, its entry names
-and a content digest: the SHA-256 over the format, kind, key and, per entry name, the dtype, shape and bytes of
-each tensor. On load the file must be a regular file of this user, not a symbolic link (opened with
-``O_NOFOLLOW``) and writable by nobody else; it is read with ``torch.load(weights_only=True)`` (tensors only, no
-code); and its kind, key, names and digest must match, the digest recomputed from the tensors just read. A file
-failing any of these (damaged bytes, truncated, another entry's file under this name, tensors re-saved with other
-values, a plain ``torch.save`` without the digest record, another user's file) is not used: it is moved aside into
-the ``corrupt/`` subfolder (as ``<name>.corrupt``), one :class:`CacheIntegrityWarning` names it, and the entry is
-recomputed and stored afresh. What is verified is what is read: a damaged byte that no tensor or record is read
-from (the zip's alignment padding, torch's serialisation id) changes nothing returned and is not reported. The
-digest detects damage and stale or mixed-up files; it is not a signature: the folder's owner is trusted, and the
-folder itself is refused where another user could write into it.
+The entries. Each file ``<kind>-<key>.pt`` is a 64-byte header (a magic string, the SHA-256 of the rest of the
+file and its length) followed by what ``torch.save`` wrote: the tensors, the kind and key the entry was stored
+under, its entry names and a content digest, the SHA-256 over the format, kind, key and, per entry name, the
+dtype, shape and bytes of each tensor. On load, in this order: the file must be a regular file of this user, not a
+symbolic link (opened with ``O_NOFOLLOW``) and writable by nobody else; its length and checksum must match its
+header (so every damaged, missing or added byte is caught before anything is parsed); it is read with
+``torch.load(weights_only=True)`` (tensors only, no code); and its kind, key, names and content digest must match,
+the digest recomputed from the tensors just read. A file failing any of these (damaged bytes, truncated, another
+entry's file under this name, tensors re-saved with other values, a plain ``torch.save``, another user's file) is
+not used: it is moved aside into the ``corrupt/`` subfolder (as ``<name>.corrupt``), one
+:class:`CacheIntegrityWarning` names it and says why, and the entry is recomputed and stored afresh. The checksums
+detect damage and stale or mixed-up files; they are not a signature: the folder's owner is trusted, and the folder
+itself is refused where another user could write into it.
 
 Where: ``$RETINATORCH_CACHE_DIR/derived``, else ``$XDG_CACHE_HOME/retinatorch/derived``, else
 ``~/.cache/retinatorch/derived`` (:func:`retinatorch.photocurrent.native.kernel_cache_dir`), created with mode
@@ -59,6 +60,7 @@ import contextlib
 import functools
 import hashlib
 import importlib.metadata
+import io
 import json
 import os
 import stat
@@ -90,6 +92,10 @@ MAX_BYTES = 2 * 2**30
 #: key. 2: the content digest, kind and format records, and the library versions in the key (#27 §1).
 ENTRY_FORMAT = 2
 
+#: The file header: this magic, the SHA-256 of the payload (the ``torch.save`` bytes that follow), the payload's
+#: length (8 bytes, little-endian) and 8 zero bytes, 64 in all (so the payload keeps torch's 64-byte alignment).
+_MAGIC = b"RETINATORCH-DC2\n"
+_HEADER_BYTES = 64
 #: The subfolder files that failed verification are moved to.
 _CORRUPT = "corrupt"
 #: The records stored beside an entry's tensors.
@@ -270,12 +276,77 @@ def _read(path: Path, kind: str, key: str):
         why = _untrusted(st)
         if why is not None:
             return None, why, st
+        why = _check_payload(f, st.st_size)
+        if why is not None:
+            return None, why, st
         try:
-            value = torch.load(f, map_location="cpu", weights_only=True)
-        except Exception as e:  # truncated, damaged, not a torch file, from an incompatible torch
+            value = torch.load(_Payload(f), map_location="cpu", weights_only=True)
+        except Exception as e:  # an intact file that this torch cannot read
             return None, f"cannot be read ({type(e).__name__}: {str(e)[:200]})", st
     tensors, why = _check_entry(value, kind, key)
     return tensors, why, st
+
+
+def _check_payload(f, size: int) -> str | None:
+    """Why the file ``f`` (at its start, ``size`` bytes) fails its header's checksum, or None; reads it through."""
+    head = f.read(_HEADER_BYTES)
+    if len(head) < _HEADER_BYTES:
+        return f"is truncated ({len(head)} bytes, less than the cache's {_HEADER_BYTES}-byte header)"
+    if head[: len(_MAGIC)] != _MAGIC:
+        return "is not a file of this cache (no retinatorch header: a plain torch.save, or another format)"
+    if head[56:] != bytes(_HEADER_BYTES - 56):
+        return "has a damaged header"
+    length = int.from_bytes(head[48:56], "little")
+    if size != _HEADER_BYTES + length:
+        return f"is {size} bytes long, not the {_HEADER_BYTES + length} its header records (truncated or appended to)"
+    h = hashlib.sha256()
+    for block in iter(lambda: f.read(1 << 20), b""):
+        h.update(block)
+    if h.digest() != head[16:48]:
+        return "does not match its checksum (damaged bytes)"
+    f.seek(_HEADER_BYTES)
+    return None
+
+
+class _Payload(io.RawIOBase):
+    """The part of a file after its header, as a file of its own (what ``torch.load`` reads)."""
+
+    def __init__(self, f):
+        super().__init__()
+        self._f = f
+        f.seek(_HEADER_BYTES)
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def seek(self, pos: int, whence: int = os.SEEK_SET) -> int:
+        if whence == os.SEEK_SET:
+            pos += _HEADER_BYTES
+        return self._f.seek(pos, whence) - _HEADER_BYTES
+
+    def tell(self) -> int:
+        return self._f.tell() - _HEADER_BYTES
+
+    def readinto(self, b) -> int:
+        return self._f.readinto(b)
+
+
+class _HashingWriter:
+    """Writes through to ``f``, hashing and counting what it writes (the payload, as ``torch.save`` writes it)."""
+
+    def __init__(self, f):
+        self.f, self.sha256, self.length = f, hashlib.sha256(), 0
+
+    def write(self, b) -> int:
+        self.sha256.update(b)
+        self.length += memoryview(b).nbytes
+        return self.f.write(b)
+
+    def flush(self) -> None:
+        self.f.flush()
 
 
 def _move_aside(folder: Path, path: Path, st: os.stat_result | None, why: str) -> None:
@@ -349,7 +420,11 @@ def _write(folder: Path, path: Path, kind: str, key: str, value: dict) -> None:
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{kind}-", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            torch.save(stored, f)
+            f.write(bytes(_HEADER_BYTES))
+            payload = _HashingWriter(f)
+            torch.save(stored, payload)
+            f.seek(0)
+            f.write(_MAGIC + payload.sha256.digest() + payload.length.to_bytes(8, "little"))
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

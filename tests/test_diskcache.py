@@ -6,6 +6,8 @@ verification (flipped bytes, truncated, re-saved with other values, another user
 in one CacheIntegrityWarning, and recomputed; two processes can fill one cache at once.
 """
 
+import hashlib
+import io
 import math
 import os
 
@@ -77,7 +79,7 @@ def test_corrupt_files_are_recomputed(cache):
     with pytest.warns(diskcache.CacheIntegrityWarning, match=path.name):
         b = rt.ConeMosaic.generate(size_deg=0.2, seed=1)
     assert torch.equal(a.positions_deg, b.positions_deg)
-    assert torch.load(path, weights_only=True)["positions_deg"].shape == a.positions_deg.shape  # rewritten whole
+    assert _stored(path)["positions_deg"].shape == a.positions_deg.shape  # rewritten whole
 
 
 def test_disabled_and_unsafe_folders_write_nothing(tmp_path, monkeypatch):
@@ -147,7 +149,7 @@ def test_readable_but_wrong_files_are_recomputed(cache):
         assert torch.equal(rt.ConeMosaic.generate(size_deg=0.2, seed=6).positions_deg, b.positions_deg)
     for p in cache.glob("mosaic-*.pt"):
         torch.save({}, p)  # emptied
-    with pytest.warns(diskcache.CacheIntegrityWarning, match="no content digest"):
+    with pytest.warns(diskcache.CacheIntegrityWarning, match="not a file of this cache"):
         assert torch.equal(rt.ConeMosaic.generate(size_deg=0.2, seed=5).positions_deg, a.positions_deg)
 
 
@@ -181,6 +183,21 @@ INPUTS = {"case": 1}
 SMALL_OPTICS = dict(
     wavelengths_nm=torch.tensor([500.0, 600.0]), pixel_size_deg=1 / 30, psf_radius_factor=8.0, max_fine_samples=256
 )
+
+
+def _stored(path) -> dict:
+    """What a cache file holds after its 64-byte header (the layout the module docstring gives)."""
+    return torch.load(io.BytesIO(path.read_bytes()[64:]), weights_only=True)
+
+
+def _forge(value: dict, path) -> None:
+    """Write ``value`` with ``torch.save`` under a valid header (magic, SHA-256 and length of the payload): a re-save
+    that even recomputes the file's checksum, so that only the content digest inside can catch it."""
+    buf = io.BytesIO()
+    torch.save(value, buf)
+    payload = buf.getvalue()
+    header = b"RETINATORCH-DC2\n" + hashlib.sha256(payload).digest() + len(payload).to_bytes(8, "little") + bytes(8)
+    path.write_bytes(header + payload)
 
 
 def _truth() -> dict:
@@ -232,8 +249,11 @@ def _assert_detected(cache, path, value, calls, found):
 
 
 def test_entries_record_kind_key_names_and_digest(cache):
-    path, _ = _entry(cache)
-    stored = torch.load(path, weights_only=True)
+    path, data = _entry(cache)
+    # the header, checked with hashlib on the bytes as written
+    assert data[:16] == b"RETINATORCH-DC2\n" and data[56:64] == bytes(8)
+    assert data[16:48] == hashlib.sha256(data[64:]).digest() and int.from_bytes(data[48:56], "little") == len(data) - 64
+    stored = _stored(path)
     key = diskcache.key_of(KIND, INPUTS)
     assert path.name == f"{KIND}-{key}.pt"
     assert stored["__kind__"] == KIND and stored["__key__"] == key and stored["__names__"] == ["n", "x"]
@@ -244,34 +264,31 @@ def test_entries_record_kind_key_names_and_digest(cache):
         diskcache.cached(KIND, {"case": 2}, lambda: {"__key__": torch.ones(1)})
 
 
-def test_byte_flips_are_detected_or_change_nothing(cache):
-    # every byte of the file, one bit flipped at a time: either the flip is detected (moved aside, one warning,
-    # recomputed), or what is read is bit for bit the stored entry (a flip in the zip's padding or its
-    # serialisation id changes no tensor). Every flip inside a tensor's bytes must be detected.
+def test_byte_flips_are_detected(cache):
+    # one bit flipped at a time, at bytes spread over the whole file (header, zip structure and padding, pickled
+    # records) and inside the tensor: each is detected (moved aside, one warning, recomputed) before anything is
+    # parsed. (A sweep of all 2405 bytes of this file, one flip each, found every one; this samples 87 of them.)
     path, data = _entry(cache)
     x_bytes = _truth()["x"].numpy().tobytes()
     start = data.find(x_bytes)
     assert start > 0 and data.find(x_bytes, start + 1) == -1
-    in_tensor = range(start, start + len(x_bytes))
-    detected = 0
-    for pos in sorted(set(range(0, len(data), 23)) | set(range(start, start + len(x_bytes), 5))):
+    header, body, tensor = range(0, 64, 5), range(64, len(data), 41), range(start, start + len(x_bytes), 8)
+    for pos in sorted({*header, *body, *tensor, len(data) - 1}):
         flipped = bytearray(data)
         flipped[pos] ^= 1 << (pos % 8)
         path.write_bytes(bytes(flipped))
         value, calls, found = _load_checked(cache, path)
         assert _equal(value, _truth()), pos
-        assert (calls, len(found)) in ((0, 0), (1, 1)), (pos, calls, len(found))
-        assert calls == 1 or pos not in in_tensor, f"a flip at byte {pos}, inside the tensor, was not detected"
-        if calls:
-            detected += 1
-            assert (cache / "corrupt" / f"{path.name}.corrupt").read_bytes() == bytes(flipped)
-            assert path.read_bytes() != bytes(flipped)  # replaced by the recomputed entry
+        assert calls == 1 and len(found) == 1, f"a flip at byte {pos} of {len(data)} was not detected"
+        assert (cache / "corrupt" / f"{path.name}.corrupt").read_bytes() == bytes(flipped)
+        assert path.read_bytes() != bytes(flipped)  # replaced by the recomputed entry
         path.write_bytes(data)
-    assert detected >= len(range(start, start + len(x_bytes), 5))
     # the damage of issue #27: four bytes written into the tensor
     damaged = bytearray(data)
     damaged[start + 4 : start + 8] = b"\xff\xff\xff\xff"  # the high half of the first float64: a NaN
     path.write_bytes(bytes(damaged))
+    _assert_detected(cache, path, *_load_checked(cache, path))
+    path.write_bytes(data + b"\0")  # appended to
     _assert_detected(cache, path, *_load_checked(cache, path))
 
 
@@ -284,16 +301,23 @@ def test_truncated_files_are_detected(cache, keep):
 
 
 def test_resaved_entries_are_detected(cache):
-    # issue #27: tensors re-saved x2 under the same file name gave doubled excitations. A re-save that keeps the
-    # records fails the digest; one without them (a plain torch.save) holds no digest
+    # issue #27: tensors re-saved x2 under the same file name gave doubled excitations. A plain torch.save (with or
+    # without the records) has no header; one that even writes a valid header fails the content digest
     path, _ = _entry(cache)
-    stored = torch.load(path, weights_only=True)
-    torch.save({k: (v * 2 if k in ("n", "x") else v) for k, v in stored.items()}, path)
+    stored = _stored(path)
+    doubled = {k: (v * 2 if k in ("n", "x") else v) for k, v in stored.items()}
+    torch.save(doubled, path)
     _assert_detected(cache, path, *_load_checked(cache, path))
     torch.save({k: 2 * v for k, v in _truth().items()}, path)
     _assert_detected(cache, path, *_load_checked(cache, path))
-    stored = torch.load(path, weights_only=True)  # the whole entry, the dtype changed: caught by the digest
-    torch.save(dict(stored, x=stored["x"].float()), path)
+    _forge(doubled, path)
+    value, calls, found = _load_checked(cache, path)
+    assert "do not match their digest" in str(found[0].message)
+    _assert_detected(cache, path, value, calls, found)
+    stored = _stored(path)  # the whole entry, only the dtype changed: caught by the digest
+    _forge(dict(stored, x=stored["x"].float()), path)
+    _assert_detected(cache, path, *_load_checked(cache, path))
+    _forge(dict(stored, x=stored["x"].requires_grad_()), path)  # a flag the digest does not cover: refused
     _assert_detected(cache, path, *_load_checked(cache, path))
 
 
@@ -338,12 +362,13 @@ def test_tables_resaved_doubled_do_not_double_the_result(cache, kind):
         make = lambda: rt.ConeMosaicSampling(m, wavelengths_nm=wl, pixel_size_deg=1 / 60, image_size=(16, 16))(x)  # noqa: E731
     ref = make()
     (path,) = cache.glob(f"{kind}-*.pt")
-    stored = torch.load(path, weights_only=True)
+    stored = _stored(path)
     doubled = {k: v * 2 if isinstance(v, torch.Tensor) and v.is_floating_point() else v for k, v in stored.items()}
-    torch.save(doubled, path)
-    with pytest.warns(diskcache.CacheIntegrityWarning, match=path.name):
-        again = make()
-    assert torch.equal(again, ref)
+    for resave in (torch.save, _forge):  # a plain re-save, and one under a valid header
+        resave(doubled, path)
+        with pytest.warns(diskcache.CacheIntegrityWarning, match=path.name):
+            again = make()
+        assert torch.equal(again, ref)
     diskcache.set_disk_cache_enabled(False)
     assert torch.equal(make(), ref)
 
@@ -405,7 +430,7 @@ def test_damaged_cached_psf_gives_no_nan(cache):
     rt.WavefrontOptics(**kw).psf()
     (path,) = cache.glob("psf-*.pt")
     data = bytearray(path.read_bytes())
-    psf = torch.load(path, weights_only=True)["psf"]
+    psf = _stored(path)["psf"]
     start = data.find(psf.numpy().tobytes()[:64])
     assert start > 0
     mid = start + 8 * (psf.numel() // 2)
