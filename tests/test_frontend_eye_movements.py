@@ -7,6 +7,8 @@ interpolation error for sub-pixel ones; the phase ramp's exactness for band-limi
 ``tests/optics/test_shift.py``.
 """
 
+import math
+
 import pytest
 import torch
 
@@ -223,3 +225,26 @@ def test_a_path_beyond_the_room_is_refused_and_room_can_be_reserved():
     for bad in (-0.1, float("nan"), "0.1"):
         with pytest.raises((ValueError, TypeError), match="eye_room_deg"):
             _filling(eye_room_deg=bad, mosaic=fe.sampler.mosaic)
+
+
+@pytest.mark.parametrize("fps", [24, 25, 30, 60])
+def test_video_frame_rates_through_eye_movements_and_photocurrents(fps):
+    # issue #31 §5: paths at the video's frame time, photocurrents at its dt (each frame runs as internal steps of at
+    # most max_step_s = 1 ms). Reference: the same stimulus on a finer clock, each frame and eye position held for m
+    # steps of dt/m <= 1/3 ms, sampled at the shared times k dt (output[k] is at k dt). The bound: the integrator's
+    # error at 1 ms steps, within 0.12% of the dark current (benchmarks/photocurrent.py), and 3x finer is converged
+    fe = build()
+    fe.photocurrent = rt.PhotocurrentODE()
+    dt = 1.0 / fps
+    paths = rt.FixationalEyeMovements(microsaccades=False).sample(
+        1, duration_s=0.25, sample_time_s=dt, generator=torch.Generator().manual_seed(0)
+    )
+    t = paths.shape[1]
+    assert t == round(0.25 * fps)
+    video = _rgb(1, 3)[:, None].expand(1, t, 3, SIZE, SIZE)
+    cur = fe(video, dt_s=dt, eye_positions_deg=paths.double())
+    assert cur.shape == (1, t, fe.sampler.n_cones) and bool(torch.isfinite(cur).all()) and float(cur.max()) < 0
+    m = math.ceil(dt * 3000)
+    fine = fe(video.repeat_interleave(m, 1), dt_s=dt / m, eye_positions_deg=paths.double().repeat_interleave(m, 1))
+    dark = float(cur[:, 0].abs().max())
+    assert float((fine[:, 0::m] - cur).abs().max()) < 2e-3 * dark

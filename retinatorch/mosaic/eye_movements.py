@@ -86,6 +86,25 @@ __all__ = ["FixationalEyeMovements", "FixationalEyeMovementsDefaults", "MICROSAC
 MICROSACCADE_TYPES = ("heatmap/fixation based", "stats based", "none")
 
 
+def _interval_means(path: torch.Tensor, step_s: float, sample_time_s: float, t_out: int) -> torch.Tensor:
+    """Means ``(B, t_out, 2)`` of a path held constant over each model step (``path`` ``(B, n, 2)``, step ``j``
+    covering ``[j, j + 1)`` steps) over the intervals ``[k r, (k + 1) r)``, ``r = sample_time_s / step_s``: each
+    step weighted by its overlap with the interval, in step units (so ``r = 1`` returns ``path`` itself, bit for
+    bit, and a whole ``r`` the mean of its ``r`` steps), summed in float64."""
+    b, n, _ = path.shape
+    dev = path.device
+    r = sample_time_s / step_s
+    slots = math.ceil(r) + 1  # the most steps one interval can touch
+    start = torch.arange(t_out, dtype=torch.float64, device=dev) * r  # (t_out,) in steps
+    end = start + r
+    j = start.floor()[:, None] + torch.arange(slots, dtype=torch.float64, device=dev)  # (t_out, slots)
+    overlap = (torch.minimum(end[:, None], j + 1) - torch.maximum(start[:, None], j)).clamp(min=0.0)
+    overlap = torch.where(j < n, overlap, 0.0)
+    idx = j.long().clamp(max=n - 1)
+    weighted = path.to(torch.float64)[:, idx] * overlap[None, :, :, None]  # (B, t_out, slots, 2)
+    return (weighted.sum(2) / r).to(path.dtype)
+
+
 @dataclass(frozen=True)
 class FixationalEyeMovementsDefaults:
     """Every default of :class:`FixationalEyeMovements`, in one place (the model and ISETBio's values are in
@@ -326,15 +345,22 @@ class FixationalEyeMovements:
         dtype=torch.float64,
         device=None,
     ) -> torch.Tensor:
-        """Paths ``(B, T, 2)`` in degrees (x, y), T = round(duration / sample_time), starting at (0, 0).
+        r"""Paths ``(B, T, 2)`` in degrees (x, y), T = round(duration / sample_time), starting at (0, 0).
 
-        The model runs at ``step_s`` (1 ms); with ``sample_time_s`` > ``step_s`` each output sample is the mean
-        position over its interval.
+        The model runs at ``step_s`` (1 ms), each position held for its step. Output sample :math:`k` is the exact
+        mean of that piecewise-constant path over its interval,
+
+        .. math:: \bar{\mathbf x}_k = \frac{1}{T_s}\int_{kT_s}^{(k+1)T_s} \mathbf x(t)\,dt,
+
+        for any ``sample_time_s`` :math:`T_s`: a whole number of steps gives the mean of those steps, and video
+        frame rates (24, 25, 30, 60 fps) weight the steps a frame boundary splits by their overlap. The integral
+        is taken from the path's cumulative sum in float64.
 
         Args:
             batch_size: number of paths B, an integer >= 0 (0: an empty ``(0, T, 2)`` result).
             duration_s: length of each path, s.
-            sample_time_s: output sampling interval, s, a whole number of model steps (None: ``step_s``).
+            sample_time_s: output sampling interval, s, > 0, any value (None: ``step_s``); e.g. ``1 / 30`` for a
+                30 fps video.
             generator: the random source (on ``device``); None: torch's default generator of ``device``.
             dtype: a floating-point dtype, of the computation and the result (float64 by default).
             device: where the paths are drawn and returned (None: the generator's device, else the CPU).
@@ -355,16 +381,12 @@ class FixationalEyeMovements:
         duration_s = _checks.check_positive_scalar(duration_s, "duration_s")
         sample_time_s = self.step_s if sample_time_s is None else sample_time_s
         sample_time_s = _checks.check_positive_scalar(sample_time_s, "sample_time_s")
-        per = sample_time_s / self.step_s
-        if abs(per - round(per)) > 1e-6 or round(per) < 1:
-            raise ValueError(
-                f"sample_time_s must be a whole number of {self.step_s * 1e3:g} ms steps, got {sample_time_s}"
-            )
-        per = int(round(per))
         t_out = int(round(duration_s / sample_time_s))
         if b == 0 or t_out == 0:  # nothing to draw (and no 2 s settling loop to run for it)
             return torch.zeros(b, t_out, 2, dtype=dtype, device=device)
-        n_keep = t_out * per
+        # the model steps that cover the t_out intervals (a step split by the last boundary counts; 1e-6 of a step
+        # absorbs the round-off of t_out * sample_time_s for whole multiples)
+        n_keep = max(1, math.ceil(t_out * sample_time_s / self.step_s - 1e-6))
         n_stab = int(round(self.stabilization_s / self.step_s))
         n = n_keep + n_stab
         kind = self.microsaccade_type if self.microsaccades else "none"
@@ -429,7 +451,7 @@ class FixationalEyeMovements:
                 ms_left = (ms_left - 1).clamp(min=0)
             x[t + 1] = x[t] + step
         path = x[n_stab + 1 : n_stab + 1 + n_keep].permute(1, 0, 2)  # (B, n_keep, 2) model units
-        path = path.reshape(b, t_out, per, 2).mean(2)
+        path = _interval_means(path, self.step_s, sample_time_s, t_out)
         path = path - path[:, :1]
         return path * (self.arcmin_per_unit / 60.0)
 

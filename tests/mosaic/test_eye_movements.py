@@ -46,10 +46,53 @@ def test_microsaccade_rate():
 
 def test_bad():
     em = rt.FixationalEyeMovements()
-    with pytest.raises(ValueError, match="whole number"):
-        em.sample(1, duration_s=0.1, sample_time_s=0.0015)
     with pytest.raises(ValueError, match="batch_size must be an integer >= 0, got -1"):
         em.sample(-1, duration_s=0.1)
+    for bad in (0.0, -1 / 30, float("nan")):
+        with pytest.raises(ValueError, match="sample_time_s"):
+            em.sample(1, duration_s=0.1, sample_time_s=bad)
+
+
+# ---------------------------------------------------------------- any frame rate (issue #31 §5)
+# The model runs at 1 ms steps, each position held for its step; an output sample is the exact mean of that
+# piecewise-constant path over its interval [k T, (k + 1) T). Reference: the same path drawn at 1 ms (same seed,
+# so the same model steps), averaged by hand with each step's overlap with the interval.
+
+
+def _mean_by_overlap(fine, dt, t_sample, t_out):
+    out = torch.zeros(fine.shape[0], t_out, 2, dtype=torch.float64)
+    for k in range(t_out):
+        a, b = k * t_sample, (k + 1) * t_sample
+        for j in range(fine.shape[1]):
+            overlap = min(b, (j + 1) * dt) - max(a, j * dt)
+            if overlap > 0:
+                out[:, k] += fine[:, j] * overlap
+        out[:, k] /= t_sample
+    return out - out[:, :1]
+
+
+@pytest.mark.parametrize("fps", [24, 25, 30, 60, 1500])
+def test_any_frame_rate_is_the_interval_mean(fps):
+    em = rt.FixationalEyeMovements()
+    t_sample, duration = 1.0 / fps, 0.2
+    t_out = round(duration * fps)
+    path = em.sample(2, duration_s=duration, sample_time_s=t_sample, generator=torch.Generator().manual_seed(3))
+    assert path.shape == (2, t_out, 2)
+    n_fine = math.ceil(t_out * t_sample / em.step_s - 1e-6)
+    fine = em.sample(2, duration_s=n_fine * em.step_s, generator=torch.Generator().manual_seed(3))
+    # the 1 ms path is re-zeroed at its first step; the interval means are affine in it, so re-zeroing the result
+    # at its first sample removes the offset either way. Tolerance: float64 round-off of a cumulative sum
+    torch.testing.assert_close(path, _mean_by_overlap(fine, em.step_s, t_sample, t_out), rtol=0, atol=1e-12)
+
+
+def test_whole_multiples_keep_their_block_means():
+    em = rt.FixationalEyeMovements()
+    g = torch.Generator().manual_seed(5)
+    fine = em.sample(3, duration_s=0.1, generator=g)
+    coarse = em.sample(3, duration_s=0.1, sample_time_s=0.004, generator=torch.Generator().manual_seed(5))
+    blocks = fine.reshape(3, 25, 4, 2).mean(2)
+    torch.testing.assert_close(coarse, blocks - blocks[:, :1], rtol=0, atol=1e-13)
+    assert em.sample(1, duration_s=0.01, sample_time_s=0.004, dtype=torch.float32).dtype == torch.float32
 
 
 @pytest.mark.parametrize("bad", [2.5, 2.0, "2", True, None, torch.tensor(2.0)])
