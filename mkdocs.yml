@@ -15,6 +15,7 @@ nav:
   - Conventions: conventions.md
   - Examples: examples.md
   - Design notes: design.md
+  - Batch evaluation on many processes: distributed.md
   - API reference:
       - Spectral core, colorimetry, α-opic quantities, observers and units: reference/spectral.md
       - Scenes and displays: reference/scene.md

@@ -27,6 +27,20 @@ on stderr that there is no progress bar (and how to get one) and goes on.
   such files are processed (scaled /255, right in range but with 8-bit steps) with a warning; save 16-bit
   colour images as ``.npy`` to keep their precision.
 
+**Files that are skipped.** A file that cannot be processed is skipped, named with its reason in the
+messages and in the output's ``failed`` / ``failed_reasons``, and the run goes on (exit status 0 when at least
+one image was processed; a rerun tries the skipped files again). The listing never opens a file, so none of
+these stops or hangs a run:
+
+- a symbolic link loop, and a dangling symbolic link (its target named);
+- a file whose name is not valid UTF-8 (on Linux a name is bytes): its name is stored as text with each
+  undecodable byte written as a ``\\xNN`` escape, ``os.fsencode(name).decode("utf-8", "backslashreplace")``, so
+  ``b"bad\\xff\\xfename.png"`` is listed as ``bad\\xff\\xfename.png``. Such a file is not read: rename it
+  to process it. (Should the escaped name equal another file's real name, `` (name 2)`` is appended to it.)
+- a file that cannot be read (no permission, an I/O error), an empty (0-byte) file, a folder named like an
+  image, and a FIFO, socket or device (which are never opened: reading a FIFO would wait forever);
+- a file that is not an image of a supported kind or is damaged (Pillow's or NumPy's message is given).
+
 **Resizing** (``--resize``) brings every image to the preset's size:
 
 - ``crop`` (default): the largest centred region with the preset's aspect ratio (square) is cut out and
@@ -85,24 +99,41 @@ reported (name and reason) and skipped, the rest are processed.
   a message naming the dead PID). Where ``fcntl`` does not exist (Windows) a warning says that concurrent
   runs are not detected.
 
-**Exit status**: 0 done; 2 the job cannot be done (nothing readable, no output folder, no such device,
-another run holds the lock, progress from other inputs, bad arguments), with a one-line reason on stderr;
-1 an operating-system error while reading or writing (e.g. disk full), also one line; 130 interrupted.
+**Exit status**: 0 done (skipped files are listed in ``failed``, see above); 2 the job cannot be done
+(nothing readable, no output folder, no such device, another run holds the lock, progress from other inputs,
+bad arguments), with a one-line reason on stderr; 1 an operating-system error while reading or writing (e.g.
+disk full), also one line; 130 interrupted.
 
-**Scaling out**: the modules run unchanged on CUDA (``--device cuda``); under ``torch.distributed`` (e.g.
-``torchrun --nproc_per_node 2 -m retinatorch evaluate ...``) each rank takes every ``world_size``-th image
-and writes ``FILE.rankK.npz`` (with its own ``.parts`` folder and lock).
+**Scaling out**: the modules run unchanged on CUDA (``--device cuda``). Under ``torchrun`` (``WORLD_SIZE`` > 1,
+e.g. ``torchrun --standalone --nproc_per_node 2 -m retinatorch evaluate ...``) the run shards the images:
+
+- It starts the process group from torchrun's environment (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``,
+  ``MASTER_ADDR``, ``MASTER_PORT``): gloo on the CPU, nccl on CUDA, where ``--device cuda`` means
+  ``cuda:LOCAL_RANK``. It destroys the group at the end.
+- Rank ``r`` of ``w`` takes items ``r, r + w, ...`` and writes them to its shard ``FILE.rank<r>-of-<w>.npz``
+  (:func:`shard_path`), with its own ``.parts`` folder and lock. Rank 0 also holds ``FILE.npz.lock``.
+- Every rank tells the others how it ended. If one failed, all stop with an error naming it (exit status 2),
+  and every rank's progress is kept. Otherwise rank 0 merges the shards into ``FILE.npz`` in input order
+  (:func:`merge_shards`). It is the file one process writes (``rank`` 0 of ``world_size`` 1), with the same
+  numbers up to float32 rounding. Every rank then removes its shard.
+- Rerunning the same command with the same number of processes resumes each rank's shard. Each rank's messages
+  start with ``rank r of w:``, and only rank 0 shows a progress bar.
+
+``docs/distributed.md`` gives the multi-node commands.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
+import errno
 import hashlib
 import io
 import json
 import os
 import re
 import shutil
+import stat
 import sys
 import tempfile
 import time
@@ -127,8 +158,52 @@ INSTALL_HINT = "pip install 'retinatorch[evaluate]'"
 _FORMAT = 2  # of the .parts folder (1: the single .partial.npz of earlier versions)
 
 
+def _text(s: str) -> str:
+    """``s`` as text that encodes to UTF-8: the bytes of a name that is not UTF-8 (which Python decodes to lone
+    surrogates, ``os.fsdecode``'s ``surrogateescape``) become ``\\xNN`` escapes, other text is unchanged.
+
+    Example:
+        >>> _text(os.fsdecode(b"bad\\xff\\xfename.png"))
+        'bad\\\\xff\\\\xfename.png'
+        >>> _text("caf\\u00e9.png")
+        'café.png'
+    """
+    try:
+        s.encode("utf-8")
+        return s
+    except UnicodeEncodeError:
+        pass
+    try:
+        return s.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+    except UnicodeEncodeError:  # a surrogate that no undecodable byte gave
+        return s.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def _skip_reason(file: Path) -> str | None:
+    """Why ``file`` is skipped without being opened (module docstring, *Files that are skipped*), else None."""
+    if _text(file.name) != file.name:
+        return "its name is not valid UTF-8 (stored with the undecodable bytes as \\xNN escapes): rename it"
+    try:
+        st = os.stat(file)
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            return "is a symbolic link loop"
+        if e.errno == errno.ENOENT and os.path.islink(file):
+            return f"is a dangling symbolic link (to {_text(os.readlink(file))}, which does not exist)"
+        return f"cannot be read ({type(e).__name__}: {_text(e.strerror or str(e))})"
+    if stat.S_ISDIR(st.st_mode):
+        return "is a folder, not a file (subfolders are not read)"
+    if not stat.S_ISREG(st.st_mode):
+        return "is not a regular file (a FIFO, socket or device)"
+    if st.st_size == 0:
+        return "is empty (0 bytes)"
+    return None
+
+
 def _npy_items(file: Path) -> list:
     """One item per image in a ``.npy`` file: ``(N, H, W, C)`` is a stack, anything else one image."""
+    if _skip_reason(file) is not None:  # listed once, reported and skipped when loaded (never opened: a FIFO)
+        return [(_text(file.name), file, None)]
     try:
         shape = np.load(file, mmap_mode="r").shape
     except Exception:  # unreadable: listed once, reported and skipped when loaded
@@ -136,6 +211,19 @@ def _npy_items(file: Path) -> list:
     if len(shape) == 4:
         return [(f"{file.name}[{i}]", file, i) for i in range(shape[0])]
     return [(file.name, file, None)]
+
+
+def _unique(items: list) -> list:
+    """``items`` with each name made unique: an escaped name (:func:`_text`) can equal another file's real name."""
+    seen, out = set(), []
+    for name, file, index in items:
+        unique, k = name, 1
+        while unique in seen:
+            k += 1
+            unique = f"{name} (name {k})"
+        seen.add(unique)
+        out.append((unique, file, index))
+    return out
 
 
 def list_items(path: Path) -> list:
@@ -154,7 +242,9 @@ def list_items(path: Path) -> list:
     if path.is_file() and path.suffix.lower() == ".npy":
         return _npy_items(path)
     if not path.exists():
-        raise ValueError(f"--images {path} does not exist")
+        if path.is_symlink():
+            raise ValueError(f"--images {_text(str(path))} is a dangling symbolic link or a symbolic link loop")
+        raise ValueError(f"--images {_text(str(path))} does not exist")
     if not path.is_dir():
         raise ValueError(f"--images must be a folder of images or a .npy stack, got {path}")
     items = []
@@ -163,8 +253,8 @@ def list_items(path: Path) -> list:
         if suffix == ".npy":
             items += _npy_items(p)
         elif suffix in IMAGE_SUFFIXES:
-            items.append((p.name, p, None))
-    return items
+            items.append((_text(p.name), p, None))
+    return _unique(items)
 
 
 def _import_pil():
@@ -560,9 +650,14 @@ class _Images(torch.utils.data.Dataset):
 
     def __getitem__(self, i):
         name, file, index = self.items[i]
-        rec = {"name": name, "file": str(Path(file).resolve()), "x": None, "err": "", "shape": None, "warn": []}
+        rec = {"name": name, "file": str(file), "x": None, "err": "", "shape": None, "warn": []}
         rec["stat"] = rec["sha256"] = None
+        why = _skip_reason(Path(file))
+        if why is not None:  # a link loop, a dangling link, a name that is not UTF-8, a FIFO, an empty file...
+            rec["err"] = why
+            return rec
         try:
+            rec["file"] = str(Path(file).resolve())
             st = os.stat(file)
             rec["stat"] = (st.st_size, st.st_mtime_ns)
             data = None
@@ -575,8 +670,11 @@ class _Images(torch.utils.data.Dataset):
             rec["x"] = resize_image(rgb, self.size, self.resize).clamp(0.0, 1.0)
         except Exception as e:  # a corrupt file is reported, not fatal
             # without the in-memory buffer's address Pillow puts in its message (reruns give the same output)
-            message = re.sub(r"<_io\.BytesIO object at 0x[0-9a-f]+>", Path(file).name, str(e))
-            rec["x"], rec["err"] = None, f"{type(e).__name__}: {message}"
+            if isinstance(e, OSError) and e.strerror:  # (its message repeats the path, which is the item's name)
+                message = f"cannot be read ({type(e).__name__}: {e.strerror})"
+            else:
+                message = f"{type(e).__name__}: {re.sub(r'<_io.BytesIO object at 0x[0-9a-f]+>', name, str(e))}"
+            rec["x"], rec["err"] = None, _text(message)
         return rec
 
 
@@ -643,6 +741,12 @@ def _progress_bar(total: int, initial: int):
     return tqdm(total=total, initial=initial, unit="img", file=sys.stderr)
 
 
+def _text_log(log):
+    """``log`` given each message as text that encodes to UTF-8 (:func:`_text`): a path or name that is not UTF-8
+    would otherwise make ``print`` raise ``UnicodeEncodeError`` on a UTF-8 stdout."""
+    return lambda message: log(_text(str(message)))
+
+
 def evaluate(
     images,
     out,
@@ -672,16 +776,24 @@ def evaluate(
         dtype: ``"float32"``, ``"float64"`` or ``"float16"``: the stored responses' dtype.
         restart: discard saved progress (otherwise it is resumed, or refused when made for other inputs).
         progress: show a tqdm progress bar on stderr.
-        rank, world_size: this process's share (default: from ``torch.distributed``, else 0 of 1).
+        rank, world_size: this process's share, items ``rank::world_size``, written to
+            :func:`shard_path` (``FILE.rankR-of-W.npz``) and not merged. By default they come from the process
+            group: the caller's (when ``torch.distributed`` is initialized), else one that this call starts from
+            ``torchrun``'s environment when ``WORLD_SIZE > 1`` (gloo on the CPU, nccl on CUDA, where ``--device
+            cuda`` means ``cuda:LOCAL_RANK``) and destroys at the end. In a group every rank must call
+            ``evaluate`` (a collective): each writes its shard, and rank 0 merges them into ``out``
+            (:func:`merge_shards`), then every rank removes its own shard. Else 0 of 1.
         log: receives the messages (skipped files, warnings, resume counts, the summary).
 
     Returns:
-        ``{"processed", "new", "resumed", "failed", "upscaled", "images_per_s", "out"}``.
+        ``{"processed", "new", "resumed", "failed", "upscaled", "images_per_s", "out"}``; in a group, every rank
+        returns the totals over the ranks and the merged ``out`` (``images_per_s``: the ranks' rates summed).
 
     Raises:
         ValueError: bad arguments, no output folder, no such device, no (readable) image, no Pillow for image
             files, the output locked by another run, or saved progress from other inputs
-            (:class:`ResumeRefused`).
+            (:class:`ResumeRefused`); in a group, also on every rank when another rank failed (naming it and
+            why), the rank's progress kept for a rerun.
         EvaluationInterrupted: Ctrl-C; the batches done so far are saved.
     """
     if preset not in PRESETS:
@@ -695,38 +807,228 @@ def evaluate(
         raise ValueError(f"resize must be one of {RESIZE_MODES}, got {resize!r}")
     if dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {tuple(DTYPES)}, got {dtype!r}")
-    if rank is None and torch.distributed.is_available() and torch.distributed.is_initialized():
-        rank, world_size = torch.distributed.get_rank(), torch.distributed.get_world_size()
-    rank, world_size = (rank or 0), (world_size or 1)
+    log = _text_log(log)
     out = Path(out)
+    dist = torch.distributed
+    started = False  # whether this call started the process group (and so destroys it)
+    if rank is None and world_size is None:
+        if dist.is_available() and dist.is_initialized():
+            rank, world_size = dist.get_rank(), dist.get_world_size()
+            grouped = world_size > 1
+        else:
+            rank, world_size, local_rank = _ranks_from_env()
+            grouped = started = world_size > 1
+            if started:
+                device = _rank_device(device, local_rank)
+    else:
+        rank, world_size, grouped = (0 if rank is None else rank), (1 if world_size is None else world_size), False
+    for name, value, least in (("rank", rank, 0), ("world_size", world_size, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
+    if rank >= world_size:
+        raise ValueError(f"rank must be < world_size, got rank {rank} of world_size {world_size}")
     _check_out_and_device(out, device)
-    if world_size > 1:
-        out = out.with_name(f"{out.stem}.rank{rank}{out.suffix}")
-    parts = out.with_name(out.name + ".parts")
+    if started:
+        backend = "nccl" if torch.device(device).type == "cuda" else "gloo"
+        if backend == "nccl":
+            torch.cuda.set_device(torch.device(device))
+        try:
+            dist.init_process_group(
+                backend, init_method="env://", rank=rank, world_size=world_size, timeout=DIST_TIMEOUT
+            )
+        except ValueError as e:  # e.g. no MASTER_ADDR / MASTER_PORT
+            raise ValueError(f"cannot start the process group (WORLD_SIZE={world_size}, {backend}): {e}") from None
+    run = dict(
+        preset=preset,
+        batch_size=batch_size,
+        device=device,
+        workers=workers,
+        resize=resize,
+        dtype=dtype,
+        restart=restart,
+        progress=progress,
+        log=log,
+    )
+    try:
+        if not grouped:
+            return _evaluate_share(images, out, rank, world_size, keep_parts=False, **run)
+        return _evaluate_grouped(images, out, rank, world_size, **run)
+    finally:
+        if started:
+            dist.destroy_process_group()
+
+
+#: How long a rank that has finished waits for the others (the collectives' timeout) when :func:`evaluate` starts
+#: the process group: a resumed run can leave one rank hours of work behind another.
+DIST_TIMEOUT = datetime.timedelta(days=7)
+
+
+def _ranks_from_env() -> tuple[int, int, int]:
+    """``(RANK, WORLD_SIZE, LOCAL_RANK)`` set by ``torchrun`` (``(0, 1, 0)`` where ``WORLD_SIZE`` is not set)."""
+    env = {}
+    for key, default in (("WORLD_SIZE", "1"), ("RANK", None), ("LOCAL_RANK", "0")):
+        text = os.environ.get(key, default)
+        if text is None:
+            text = "0" if env["WORLD_SIZE"] == 1 else None
+        if text is None:
+            raise ValueError(f"WORLD_SIZE={env['WORLD_SIZE']} is set but RANK is not (start the ranks with torchrun)")
+        try:
+            env[key] = int(text)
+        except ValueError:
+            raise ValueError(f"environment variable {key} must be an integer, got {text!r}") from None
+    if env["WORLD_SIZE"] > 1 and not torch.distributed.is_available():
+        raise ValueError(f"WORLD_SIZE={env['WORLD_SIZE']}, but this PyTorch has no torch.distributed")
+    return env["RANK"], env["WORLD_SIZE"], env["LOCAL_RANK"]
+
+
+def _rank_device(device: str, local_rank: int) -> str:
+    """``--device cuda`` (no index) under torchrun: this rank's GPU on its node, ``cuda:LOCAL_RANK``."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        return device  # refused by _check_out_and_device
+    return f"cuda:{local_rank}" if dev.type == "cuda" and dev.index is None else device
+
+
+def shard_path(out, rank: int, world_size: int) -> Path:
+    """Rank ``rank``'s share of the output ``out`` when ``world_size`` processes evaluate: ``FILE.rankR-of-W.npz``.
+
+    Its progress folder and lock are this path with ``.parts`` and ``.lock`` appended.
+
+    Example:
+        >>> shard_path("res/out.npz", 1, 4).name
+        'out.rank1-of-4.npz'
+    """
+    out = Path(out)
+    return out.with_name(f"{out.stem}.rank{rank}-of-{world_size}{out.suffix}")
+
+
+def _list_checked(images) -> list:
+    """:func:`list_items`, refusing an empty list and image files without Pillow."""
     all_items = list_items(Path(images))
     if not all_items:
         looked = ", ".join(sorted(IMAGE_SUFFIXES | {".npy"}))
-        raise ValueError(f"no images found in {images} (looked for {looked})")
+        raise ValueError(f"no images found in {_text(str(images))} (looked for {looked})")
     if any(Path(f).suffix.lower() != ".npy" for _, f, _ in all_items):
         try:
             _import_pil()
         except ImportError as e:
-            raise ValueError(f"{images} holds image files: {e}") from None
+            raise ValueError(f"{_text(str(images))} holds image files: {e}") from None
+    return all_items
+
+
+def _evaluate_share(images, out, rank, world_size, *, keep_parts, all_items=None, lock=True, **run):
+    """Items ``rank::world_size`` of the listing into ``out``, or for ``world_size > 1`` into its
+    :func:`shard_path`; with ``lock``, under the output's lock (else the caller holds it)."""
+    if all_items is None:
+        all_items = _list_checked(images)
+    if world_size > 1:
+        out = shard_path(out, rank, world_size)
     items = all_items[rank::world_size]
-    cfg = PRESETS[preset]
-    size = cfg["image_size"]
-    settings = _settings(images, items, preset, cfg, resize, dtype, rank, world_size)
-    lock = _Lock(out.with_name(out.name + ".lock"), log)
+    cfg = PRESETS[run["preset"]]
+    settings = _settings(images, items, run["preset"], cfg, run["resize"], run["dtype"], rank, world_size)
+    held = _Lock(out.with_name(out.name + ".lock"), run["log"]) if lock else None
     try:
         return _evaluate_locked(
-            items, images, out, parts, settings, cfg, size, batch_size, device, workers, restart, progress, log
+            items,
+            images,
+            out,
+            out.with_name(out.name + ".parts"),
+            settings,
+            cfg,
+            cfg["image_size"],
+            run["batch_size"],
+            run["device"],
+            run["workers"],
+            run["restart"],
+            run["progress"],
+            run["log"],
+            keep_parts,
         )
     finally:
-        lock.release()
+        if held is not None:
+            held.release()
+
+
+def _evaluate_grouped(images, out, rank, world_size, *, log, progress, **run):
+    """One rank of a process group: its shard (:func:`shard_path`), then, on rank 0, the shards merged into ``out``.
+
+    Every rank calls it (a collective): each learns the others' outcome (``all_gather_object``), so an error on
+    one rank ends every rank with an error instead of leaving them waiting.
+    """
+    dist = torch.distributed
+    prefix = f"rank {rank} of {world_size}: "
+
+    def ranked(message):
+        log(prefix + message)
+
+    shard = shard_path(out, rank, world_size)
+    shard_lock = out_lock = None
+    summary, error, names = None, None, None
+    try:
+        if rank == 0:  # the merged output's lock, against a second job (or a single process) on the same --out
+            out_lock = _Lock(out.with_name(out.name + ".lock"), ranked)
+        all_items = _list_checked(images)
+        names = [name for name, _, _ in all_items]
+        shard_lock = _Lock(shard.with_name(shard.name + ".lock"), ranked)
+        summary = _evaluate_share(
+            images,
+            out,
+            rank,
+            world_size,
+            keep_parts=True,
+            all_items=all_items,
+            lock=False,
+            log=ranked,
+            progress=progress and rank == 0,
+            **run,
+        )
+    except Exception as e:  # told to the other ranks below, then raised
+        error = e
+    digest = None if names is None else hashlib.sha256("\n".join(names).encode()).hexdigest()
+    outcomes = [None] * world_size
+    try:
+        dist.all_gather_object(
+            outcomes, (None if error is None else f"{type(error).__name__}: {error}", digest, summary)
+        )
+        failed = [(r, why) for r, (why, _, _) in enumerate(outcomes) if why is not None]
+        if error is not None:
+            raise error
+        if failed:
+            r, why = failed[0]
+            raise ValueError(f"rank {r} of {world_size} failed ({why}); this rank's progress is kept")
+        if len({d for _, d, _ in outcomes}) > 1:
+            raise ValueError(
+                f"the ranks listed different images in {_text(str(images))} (was the folder changed while they "
+                "started?); their progress is kept: rerun the same command"
+            )
+        merged, why = None, None
+        if rank == 0:
+            try:
+                merged = merge_shards(out, world_size, names, log=ranked)
+            except (ValueError, OSError) as e:
+                why = e
+        box = [(None if why is None else f"{type(why).__name__}: {why}", merged, isinstance(why, _NothingReadable))]
+        dist.broadcast_object_list(box, src=0)
+        why_text, merged, nothing = box[0]
+        if why_text is None or nothing:  # merged (or nothing to merge): this rank's shard is no longer needed
+            shutil.rmtree(shard.with_name(shard.name + ".parts"), ignore_errors=True)
+            shard.unlink(missing_ok=True)
+        if why is not None:
+            raise why
+        if why_text is not None:
+            raise ValueError(f"rank 0 could not merge the shards into {_text(str(out))} ({why_text})")
+    finally:
+        for lock in (shard_lock, out_lock):
+            if lock is not None:
+                lock.release()
+    rates = [s["images_per_s"] for _, _, s in outcomes]
+    total = {k: sum(s[k] for _, _, s in outcomes) for k in ("new", "resumed", "upscaled")}
+    return {**merged, **total, "images_per_s": sum(rates), "out": str(out)}
 
 
 def _evaluate_locked(
-    items, images, out, parts, settings, cfg, size, batch_size, device, workers, restart, progress, log
+    items, images, out, parts, settings, cfg, size, batch_size, device, workers, restart, progress, log, keep_parts
 ):
     resize, dtype, preset = settings["resize"], settings["dtype"], settings["preset"]
     if restart and parts.exists():
@@ -820,7 +1122,9 @@ def _evaluate_locked(
     failed = [n for n in ranked if saved[n][0] is None]
     if not done and settings["world_size"] == 1:  # every file failed: an error, not an empty result
         shutil.rmtree(parts, ignore_errors=True)
-        raise ValueError(f"no readable image in {images} ({len(failed)} file(s) failed, see the messages above)")
+        raise _NothingReadable(
+            f"no readable image in {_text(str(images))} ({len(failed)} file(s) failed, see the messages above)"
+        )
     rate = n_new / max(time.perf_counter() - t0, 1e-9)
     s = fe.sampler
     _save_npz_atomic(
@@ -840,7 +1144,8 @@ def _evaluate_locked(
         rank=np.array(settings["rank"]),
         world_size=np.array(settings["world_size"]),
     )
-    shutil.rmtree(parts, ignore_errors=True)
+    if not keep_parts:  # (a rank of a group keeps them until its shard is merged)
+        shutil.rmtree(parts, ignore_errors=True)
     for kind, count in warned.items():
         if count > 1:
             log(f"warning: {count} files had the warning of kind {kind!r} above")
@@ -862,6 +1167,80 @@ def _evaluate_locked(
         "images_per_s": rate,
         "out": str(out),
     }
+
+
+class _NothingReadable(ValueError):
+    """Every item failed: an error, and nothing is written."""
+
+
+#: The keys of an output file that every shard of one run holds equal (the mosaic, the settings).
+_SHARED_KEYS = ("preset", "config", "resize", "positions_deg", "cone_types", "wavelengths_nm", "integration_time_s")
+
+
+def merge_shards(out, world_size: int, names, *, log=print) -> dict:
+    """The ``world_size`` shards of ``out`` (:func:`shard_path`) merged into ``out``, in input order.
+
+    :func:`evaluate` calls it on rank 0 of a process group once every rank has written its shard. The merged file
+    is what one process writes: the same keys, items in the order of ``names``, ``rank`` 0 of ``world_size`` 1.
+    The shards are read, not removed.
+
+    Args:
+        out: the output ``.npz`` file.
+        world_size: how many shards there are.
+        names: every item's name in input order (``[n for n, _, _ in list_items(images)]``).
+        log: receives the summary line.
+
+    Returns:
+        ``{"processed", "failed", "out"}``.
+
+    Raises:
+        ValueError: a shard is missing or unreadable, the shards were made with other settings or mosaics, their
+            items are not exactly ``names``, or no item was processed (nothing is written then).
+    """
+    out = Path(out)
+    shards = []
+    for r in range(world_size):
+        path = shard_path(out, r, world_size)
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                shards.append({k: z[k] for k in z.files})
+        except FileNotFoundError:
+            raise ValueError(f"shard {_text(str(path))} of rank {r} is missing") from None
+        except Exception as e:
+            raise ValueError(f"shard {_text(str(path))} of rank {r} cannot be read ({type(e).__name__}: {e})") from None
+        if (int(shards[-1]["rank"]), int(shards[-1]["world_size"])) != (r, world_size):
+            raise ValueError(f"{_text(str(path))} is not rank {r} of {world_size}")
+    for key in _SHARED_KEYS:
+        for r, shard in enumerate(shards[1:], start=1):
+            if shard[key].shape != shards[0][key].shape or not np.array_equal(shard[key], shards[0][key]):
+                raise ValueError(f"the shards of {_text(str(out))} differ: rank {r}'s {key} is not rank 0's")
+    order = {name: i for i, name in enumerate(names)}
+    done = [(str(n), sh["responses"][i], sh["source_shape_px"][i]) for sh in shards for i, n in enumerate(sh["names"])]
+    failed = [(str(n), str(why)) for sh in shards for n, why in zip(sh["failed"], sh["failed_reasons"])]
+    found = [n for n, _, _ in done] + [n for n, _ in failed]
+    if len(found) != len(order) or set(found) != set(order):
+        raise ValueError(
+            f"the shards of {_text(str(out))} hold {len(found)} items, not the {len(order)} listed "
+            f"({len(set(found) - set(order))} unknown, {len(set(order) - set(found))} missing)"
+        )
+    if not done:
+        raise _NothingReadable(f"no readable image ({len(failed)} file(s) failed, see the messages above)")
+    done.sort(key=lambda d: order[d[0]])
+    failed.sort(key=lambda f: order[f[0]])
+    n_cones = shards[0]["positions_deg"].shape[0]
+    _save_npz_atomic(
+        out,
+        names=np.array([n for n, _, _ in done], dtype=str),
+        responses=np.stack([r for _, r, _ in done]).reshape(len(done), n_cones),
+        source_shape_px=np.stack([s for _, _, s in done]).astype(np.int64).reshape(len(done), 2),
+        failed=np.array([n for n, _ in failed], dtype=str),
+        failed_reasons=np.array([why for _, why in failed], dtype=str),
+        **{key: shards[0][key] for key in _SHARED_KEYS},
+        rank=np.array(0),
+        world_size=np.array(1),
+    )
+    log(f"merged the {world_size} shards into {out}: {len(done)} images ({len(failed)} failed)")
+    return {"processed": len(done), "failed": len(failed), "out": str(out)}
 
 
 def _preset_lines() -> str:

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -468,42 +469,94 @@ def test_cli(folder, tmp_path):
     assert r.stderr == ""  # --no-progress: no bar, no notes
 
 
-def _worker(rank, folder, out, init):
-    ev.PRESETS["tiny"] = TINY  # a spawned process starts without the test's presets
-    torch.distributed.init_process_group("gloo", init_method=f"file://{init}", rank=rank, world_size=2)
-    evaluate(folder, out, preset="tiny", batch_size=2, progress=False, log=quiet)
-    torch.distributed.barrier()
-    torch.distributed.destroy_process_group()
-
-
-def test_ranks_from_torch_distributed_shard_the_items(folder, tmp_path, monkeypatch):
-    # evaluate asks torch.distributed for the rank and world size; here for each of two ranks in turn
+def test_explicit_ranks_write_shards_that_merge_into_the_single_process_output(folder, tmp_path):
+    # rank and world_size given (no process group): each call writes its own shard, unmerged
+    full = load(run(folder, tmp_path / "one.npz")["out"])
     names = []
     for rank in range(2):
-        monkeypatch.setattr(torch.distributed, "is_initialized", lambda: True)
-        monkeypatch.setattr(torch.distributed, "get_rank", lambda rank=rank: rank)
-        monkeypatch.setattr(torch.distributed, "get_world_size", lambda: 2)
-        s = run(folder, tmp_path / "ddp.npz")
-        assert s["out"] == str(tmp_path / f"ddp.rank{rank}.npz")
+        s = run(folder, tmp_path / "ddp.npz", rank=rank, world_size=2)
+        assert (
+            s["out"] == str(ev.shard_path(tmp_path / "ddp.npz", rank, 2)) == str(tmp_path / f"ddp.rank{rank}-of-2.npz")
+        )
         z = load(s["out"])
         assert int(z["world_size"]) == 2 and int(z["rank"]) == rank
         names.append(list(z["names"]) + list(z["failed"]))
     # sorted: broken.png, img0..img4; rank 0 takes items 0, 2, 4, rank 1 items 1, 3, 5
     assert names == [["img1.png", "img3.png", "broken.png"], ["img0.png", "img2.png", "img4.png"]]
     assert not (tmp_path / "ddp.npz").exists()
+    listed = [n for n, _, _ in ev.list_items(folder)]
+    m = ev.merge_shards(tmp_path / "ddp.npz", 2, listed, log=quiet)
+    assert m == {"processed": 5, "failed": 1, "out": str(tmp_path / "ddp.npz")}
+    merged = load(tmp_path / "ddp.npz")
+    assert list(merged) == list(full)  # the same keys, in the same order
+    for key in full:  # same front end in this process, same per-image computation: the same bits
+        np.testing.assert_array_equal(merged[key], full[key], err_msg=key)
+    with pytest.raises(ValueError, match="hold 6 items, not the 7 listed"):
+        ev.merge_shards(tmp_path / "ddp.npz", 2, [*listed, "extra.png"], log=quiet)
+    with pytest.raises(ValueError, match=r"ddp.rank0-of-3.npz of rank 0 is missing"):
+        ev.merge_shards(tmp_path / "ddp.npz", 3, listed, log=quiet)
 
 
-@pytest.mark.slow  # two fresh processes, each building its front end (about 30 s on 2 busy cores)
-def test_two_gloo_processes_shard(folder, tmp_path):
-    # torch.distributed on CPU: each of two gloo ranks takes every other image and writes its own shard
+def test_ranks_from_the_environment(monkeypatch, tmp_path, capsys):
+    for key in ("WORLD_SIZE", "RANK", "LOCAL_RANK"):
+        monkeypatch.delenv(key, raising=False)
+    assert ev._ranks_from_env() == (0, 1, 0)
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    with pytest.raises(ValueError, match="WORLD_SIZE=2 is set but RANK is not"):
+        ev._ranks_from_env()
+    monkeypatch.setenv("RANK", "one")
+    with pytest.raises(ValueError, match="RANK must be an integer, got 'one'"):
+        ev._ranks_from_env()
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    assert ev._ranks_from_env() == (1, 2, 1)
+    assert ev._rank_device("cuda", 1) == "cuda:1" and ev._rank_device("cuda:0", 1) == "cuda:0"
+    assert ev._rank_device("cpu", 1) == "cpu"
+    # WORLD_SIZE > 1 without a rendezvous address: one line, exit status 2
+    monkeypatch.delenv("MASTER_ADDR", raising=False)
+    argv = ["evaluate", "--images", str(tmp_path), "--out", str(tmp_path / "r.npz"), "--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: cannot start the process group (WORLD_SIZE=2, gloo)") and err.count("\n") == 1
+
+
+def test_torchrun_shards_resumes_per_rank_and_merges(folder, tmp_path, monkeypatch):
+    """``torchrun --nproc_per_node 2 -m retinatorch evaluate``: two gloo ranks, each its own shard and lock, one
+    resuming its interrupted shard, merged by rank 0 into the single-process output."""
+    # the smallest shipped preset: the command runs as users run it (fresh processes know no test preset)
+    kw = dict(preset="human-1deg", batch_size=1)
+    ref = load(run(folder, tmp_path / "ref.npz", **kw)["out"])
     out = tmp_path / "ddp.npz"
-    torch.multiprocessing.spawn(_worker, args=(folder, out, tmp_path / "init"), nprocs=2, join=True)
-    names = []
-    for r in range(2):
-        z = load(tmp_path / f"ddp.rank{r}.npz")
-        names += list(z["names"]) + list(z["failed"])
-        assert int(z["world_size"]) == 2 and int(z["rank"]) == r
-    assert sorted(names) == sorted([f"img{i}.png" for i in range(5)] + ["broken.png"])
+    _partial_run(monkeypatch, folder, out, n=2, rank=1, world_size=2, **kw)  # rank 1: 2 of its 3 items saved
+    assert len(list((tmp_path / "ddp.rank1-of-2.npz.parts").glob("batch-*.npz"))) == 2
+    root = str(Path(ev.__file__).resolve().parents[1])  # this checkout's package, not an installed one
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "RETINATORCH_DISK_CACHE": "0", "PYTHONPATH": root}
+    for key in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        env.pop(key, None)
+    argv = ["--images", str(folder), "--out", str(out), "--preset", "human-1deg", "--batch-size", "1", "--no-progress"]
+    r = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
+        + ["-m", "retinatorch", "evaluate", *argv],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "rank 1 of 2: resuming from" in r.stdout and "2 of 3 images done in 2 saved batch(es); 1 to do" in r.stdout
+    assert "rank 0 of 2: merged the 2 shards into" in r.stdout and "5 images (1 failed)" in r.stdout
+    z = load(out)
+    assert list(z) == list(ref)  # the single-process file's keys, in its order
+    assert list(z["names"]) == list(ref["names"]) == [f"img{i}.png" for i in range(5)]
+    assert list(z["failed"]) == ["broken.png"] and list(z["failed_reasons"]) == list(ref["failed_reasons"])
+    assert int(z["rank"]) == 0 and int(z["world_size"]) == 1  # the whole output, as one process writes it
+    for key in ("source_shape_px", "positions_deg", "cone_types", "wavelengths_nm", "integration_time_s"):
+        np.testing.assert_array_equal(z[key], ref[key], err_msg=key)
+    # other processes built their own front ends: float32 sums may round differently (as in the SIGKILL test)
+    np.testing.assert_allclose(z["responses"], ref["responses"], rtol=1e-6, atol=0)
+    # the shards, their progress folders and the locks are gone
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ddp.npz", "imgs", "ref.npz"]
 
 
 def _responses(z, name):
@@ -793,3 +846,84 @@ def test_cut_write_leaves_previous_file_intact(tmp_path, monkeypatch):
     with np.load(target) as z:
         np.testing.assert_array_equal(z["a"], np.arange(3))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.npz"]
+
+
+@pytest.fixture
+def odd_folder(tmp_path, monkeypatch):
+    """Two good images among files that cannot be processed, each of which stopped (or would hang) a run before."""
+    from PIL import Image
+
+    d = tmp_path / "odd"
+    d.mkdir()
+    rng = np.random.default_rng(3)
+    for name in ("good0.png", "good1.png"):
+        Image.fromarray((rng.random((20, 20, 3)) * 255).astype(np.uint8)).save(d / name)
+    os.symlink("loop-b.png", d / "loop-a.png")  # a symbolic link loop: Path.resolve() raised RuntimeError
+    os.symlink("loop-a.png", d / "loop-b.png")
+    os.symlink("missing.png", d / "dangling.png")
+    # a valid PNG whose name is not UTF-8: the names' hash raised UnicodeEncodeError before any image
+    os.link(d / "good0.png", os.fsencode(d) + b"/bad\xff\xfename.png")
+    (d / "empty.png").write_bytes(b"")
+    (d / "empty.npy").write_bytes(b"")
+    (d / "folder.png").mkdir()
+    os.mkfifo(d / "fifo.png")  # reading it would wait forever for a writer
+    os.mkfifo(d / "fifo.npy")
+    locked = d / "locked.png"
+    locked.write_bytes((d / "good1.png").read_bytes())
+    locked.chmod(0)
+    if os.access(locked, os.R_OK):  # root reads a 000 file: make the read fail as the kernel does for others
+        real = ev.Path.read_bytes
+
+        def read_bytes(self):
+            if stat.S_IMODE(os.stat(self).st_mode) == 0:
+                raise PermissionError(13, "Permission denied", str(self))
+            return real(self)
+
+        monkeypatch.setattr(ev.Path, "read_bytes", read_bytes)
+    return d
+
+
+ODD_REASONS = {
+    "bad\\xff\\xfename.png": "its name is not valid UTF-8",
+    "dangling.png": "is a dangling symbolic link (to missing.png, which does not exist)",
+    "empty.npy": "is empty (0 bytes)",
+    "empty.png": "is empty (0 bytes)",
+    "fifo.npy": "is not a regular file",
+    "fifo.png": "is not a regular file",
+    "folder.png": "is a folder, not a file",
+    "locked.png": "cannot be read (PermissionError: Permission denied)",
+    "loop-a.png": "is a symbolic link loop",
+    "loop-b.png": "is a symbolic link loop",
+}
+
+
+def test_odd_files_are_skipped_named_and_the_run_goes_on(odd_folder, tmp_path):
+    for _ in range(2):  # and again on a rerun (the first run's output is recomputed)
+        logs = []
+        s = run(odd_folder, tmp_path / "r.npz", log=logs.append)
+        assert s["processed"] == 2 and s["failed"] == len(ODD_REASONS)
+        z = load(tmp_path / "r.npz")
+        assert list(z["names"]) == ["good0.png", "good1.png"]
+        # the non-UTF-8 name, escaped, sorts by its bytes as listed (b"bad\xff..." before b"dangling")
+        assert sorted(z["failed"]) == sorted(ODD_REASONS)
+        for name, reason in zip(z["failed"], z["failed_reasons"]):
+            assert reason.startswith(ODD_REASONS[name]), (name, reason)
+            assert any(m == f"skipped {name}: {reason}" for m in logs), (name, logs)
+        for m in logs:
+            m.encode("utf-8")  # every message prints on a UTF-8 stdout
+
+
+def test_odd_files_cli_exit_status_and_output(odd_folder, tmp_path, capsys):
+    argv = ["evaluate", "--images", str(odd_folder), "--out", str(tmp_path / "c.npz"), "--preset", "tiny"]
+    assert main([*argv, "--no-progress", "--batch-size", "3"]) == 0
+    out = capsys.readouterr().out
+    out.encode("utf-8")
+    assert "skipped bad\\xff\\xfename.png: its name is not valid UTF-8" in out
+    assert "saved 2 images (10 failed)" in out
+
+
+def test_images_argument_that_is_a_link_loop(tmp_path):
+    os.symlink("b", tmp_path / "a")
+    os.symlink("a", tmp_path / "b")
+    with pytest.raises(ValueError, match="is a dangling symbolic link or a symbolic link loop"):
+        run(tmp_path / "a", tmp_path / "r.npz")
