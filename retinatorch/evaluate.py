@@ -36,7 +36,7 @@ these stops or hangs a run:
 - a file whose name is not valid UTF-8 (on Linux a name is bytes): its name is stored as text with each
   undecodable byte written as a ``\\xNN`` escape, ``os.fsencode(name).decode("utf-8", "backslashreplace")``, so
   ``b"bad\\xff\\xfename.png"`` is listed as ``bad\\xff\\xfename.png``. Such a file is not read: rename it
-  to process it. (Should the escaped name equal another file's real name, `` (name 2)`` is appended to it.)
+  to process it. (Should the escaped name equal another file's real name, ``(name 2)`` is appended to it.)
 - a file that cannot be read (no permission, an I/O error), an empty (0-byte) file, a folder named like an
   image, and a FIFO, socket or device (which are never opened: reading a FIFO would wait forever);
 - a file that is not an image of a supported kind or is damaged (Pillow's or NumPy's message is given).
@@ -1052,10 +1052,10 @@ def _evaluate_locked(
     next_shard = 1 + max((_shard_index(p) for p in parts.glob("batch-*.npz*")), default=-1)
     todo = [it for it in items if it[0] not in saved]
     if shards:
-        retried = sum(len(shard["failed"]) for shard in shards)
+        retried = len({n for shard in shards for n in shard["failed"] if n in order and n not in saved})
         log(
             f"resuming from {parts}: {resumed} of {len(items)} images done in {len(shards)} saved batch(es); "
-            f"{len(todo)} to do ({retried} of them failed before and are retried)"
+            f"{len(todo)} to do ({retried} of them failed before and {'is' if retried == 1 else 'are'} retried)"
         )
     loader = torch.utils.data.DataLoader(
         _Images(todo, size, resize), batch_size=batch_size, num_workers=workers, collate_fn=_collate

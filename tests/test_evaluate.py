@@ -497,6 +497,56 @@ def test_explicit_ranks_write_shards_that_merge_into_the_single_process_output(f
         ev.merge_shards(tmp_path / "ddp.npz", 3, listed, log=quiet)
 
 
+def _fake_group(monkeypatch, rank, world_size, others):
+    """torch.distributed as rank ``rank`` of a group sees it, the other ranks' outcomes given by ``others(r, own)``
+    (what each rank sends: its error text or None, the digest of its listing, its summary)."""
+    d = torch.distributed
+    monkeypatch.setattr(d, "is_initialized", lambda: True)
+    monkeypatch.setattr(d, "get_rank", lambda: rank)
+    monkeypatch.setattr(d, "get_world_size", lambda: world_size)
+
+    def all_gather_object(outcomes, own):
+        for r in range(world_size):
+            outcomes[r] = own if r == rank else others(r, own)
+
+    monkeypatch.setattr(d, "all_gather_object", all_gather_object)
+    monkeypatch.setattr(d, "broadcast_object_list", lambda box, src: None)  # rank 0 sends its own box
+
+
+def test_a_group_rank_waits_for_the_others_keeps_its_progress_on_their_error_and_merges(folder, tmp_path, monkeypatch):
+    # rank 0 of a caller's group (the collectives faked in-process): rank 1's shard comes from an explicit call
+    full = load(run(folder, tmp_path / "one.npz")["out"])
+    out = tmp_path / "ddp.npz"
+    rank1 = run(folder, out, rank=1, world_size=2)
+    assert rank1["processed"] == 3 and rank1["failed"] == 0
+    _fake_group(monkeypatch, 0, 2, lambda r, own: ("ValueError: disk on fire", own[1], None))
+    with pytest.raises(
+        ValueError, match=r"rank 1 of 2 failed \(ValueError: disk on fire\); this rank's progress is kept"
+    ):
+        run(folder, out)
+    parts = tmp_path / "ddp.rank0-of-2.npz.parts"
+    assert len(list(parts.glob("batch-*.npz"))) == 2 and not out.exists()  # rank 0's 3 items, batches of 2
+    assert not list(tmp_path.glob("*.lock"))  # the locks are released
+    _fake_group(monkeypatch, 0, 2, lambda r, own: (None, "another listing", rank1))
+    with pytest.raises(ValueError, match="the ranks listed different images"):
+        run(folder, out)
+    logs = []
+    _fake_group(monkeypatch, 0, 2, lambda r, own: (None, own[1], rank1))
+    s = run(folder, out, log=logs.append)
+    # rank 0 resumes its shard: img1, img3 done, broken.png (failed, in each of the 3 runs' batches) retried
+    resumed = "2 of 3 images done in 3 saved batch(es); 1 to do (1 of them failed before and is retried)"
+    assert any(m.startswith("rank 0 of 2: resuming from") and resumed in m for m in logs), logs
+    assert any(m.startswith("rank 0 of 2: merged the 2 shards into") for m in logs), logs
+    # the totals over both ranks: rank 0 2 resumed (and broken.png failed again), rank 1 3 new
+    assert (s["processed"], s["failed"], s["new"], s["resumed"], s["out"]) == (5, 1, 3, 2, str(out))
+    z = load(out)
+    assert list(z) == list(full)
+    for key in full:  # the same front end in this process: the same bits as the single-process run
+        np.testing.assert_array_equal(z[key], full[key], err_msg=key)
+    # rank 0 removed its own shard and progress; rank 1's is rank 1's to remove (it was not in this group)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ddp.npz", "ddp.rank1-of-2.npz", "imgs", "one.npz"]
+
+
 def test_ranks_from_the_environment(monkeypatch, tmp_path, capsys):
     for key in ("WORLD_SIZE", "RANK", "LOCAL_RANK"):
         monkeypatch.delenv(key, raising=False)
@@ -927,3 +977,12 @@ def test_images_argument_that_is_a_link_loop(tmp_path):
     os.symlink("a", tmp_path / "b")
     with pytest.raises(ValueError, match="is a dangling symbolic link or a symbolic link loop"):
         run(tmp_path / "a", tmp_path / "r.npz")
+
+
+def test_an_escaped_name_that_equals_a_real_name_is_made_unique(tmp_path):
+    # a real file named with the four characters \xff, beside one whose name holds the byte 0xff
+    (tmp_path / "bad\\xff.png").write_bytes(b"x")
+    with open(os.fsencode(tmp_path) + b"/bad\xff.png", "wb") as f:
+        f.write(b"x")
+    names = [name for name, _, _ in ev.list_items(tmp_path)]
+    assert names == ["bad\\xff.png", "bad\\xff.png (name 2)"]
