@@ -1008,7 +1008,7 @@ def _evaluate_grouped(images, out, rank, world_size, *, log, progress, **run):
                 merged = merge_shards(out, world_size, names, log=ranked)
             except (ValueError, OSError) as e:
                 why = e
-        box = [(None if why is None else f"{type(why).__name__}: {why}", merged, isinstance(why, _NothingReadable))]
+        box = [(None if why is None else str(why), merged, isinstance(why, _NothingReadable))]
         dist.broadcast_object_list(box, src=0)
         why_text, merged, nothing = box[0]
         if why_text is None or nothing:  # merged (or nothing to merge): this rank's shard is no longer needed

@@ -898,6 +898,14 @@ def test_cut_write_leaves_previous_file_intact(tmp_path, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.npz"]
 
 
+def _non_utf8_file(path: bytes, data: bytes) -> None:
+    try:
+        with open(path, "wb") as f:
+            f.write(data)
+    except OSError as e:  # e.g. macOS's APFS refuses names that are not UTF-8
+        pytest.skip(f"this filesystem refuses a name that is not UTF-8 ({e})")
+
+
 @pytest.fixture
 def odd_folder(tmp_path, monkeypatch):
     """Two good images among files that cannot be processed, each of which stopped (or would hang) a run before."""
@@ -912,7 +920,7 @@ def odd_folder(tmp_path, monkeypatch):
     os.symlink("loop-a.png", d / "loop-b.png")
     os.symlink("missing.png", d / "dangling.png")
     # a valid PNG whose name is not UTF-8: the names' hash raised UnicodeEncodeError before any image
-    os.link(d / "good0.png", os.fsencode(d) + b"/bad\xff\xfename.png")
+    _non_utf8_file(os.fsencode(d) + b"/bad\xff\xfename.png", (d / "good0.png").read_bytes())
     (d / "empty.png").write_bytes(b"")
     (d / "empty.npy").write_bytes(b"")
     (d / "folder.png").mkdir()
@@ -982,7 +990,6 @@ def test_images_argument_that_is_a_link_loop(tmp_path):
 def test_an_escaped_name_that_equals_a_real_name_is_made_unique(tmp_path):
     # a real file named with the four characters \xff, beside one whose name holds the byte 0xff
     (tmp_path / "bad\\xff.png").write_bytes(b"x")
-    with open(os.fsencode(tmp_path) + b"/bad\xff.png", "wb") as f:
-        f.write(b"x")
+    _non_utf8_file(os.fsencode(tmp_path) + b"/bad\xff.png", b"x")
     names = [name for name, _, _ in ev.list_items(tmp_path)]
     assert names == ["bad\\xff.png", "bad\\xff.png (name 2)"]
