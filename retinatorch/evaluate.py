@@ -823,8 +823,10 @@ def evaluate(
     else:
         rank, world_size, grouped = (0 if rank is None else rank), (1 if world_size is None else world_size), False
     for name, value, least in (("rank", rank, 0), ("world_size", world_size, 1)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < least:
-            raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
+        if value < least:
+            raise ValueError(f"{name} must be an integer >= {least}, got {value}")
     if rank >= world_size:
         raise ValueError(f"rank must be < world_size, got rank {rank} of world_size {world_size}")
     _check_out_and_device(out, device)

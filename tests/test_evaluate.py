@@ -543,6 +543,19 @@ def test_a_group_rank_waits_for_the_others_keeps_its_progress_on_their_error_and
     assert list(z) == list(full)
     for key in full:  # the same front end in this process: the same bits as the single-process run
         np.testing.assert_array_equal(z[key], full[key], err_msg=key)
+    # this rank's own error (the merged output locked by another job) is raised here, after the others were told
+    told = []
+    _fake_group(monkeypatch, 0, 2, lambda r, own: told.append(own) or (None, own[1], rank1))
+    lock = ev._Lock(tmp_path / "ddp.npz.lock", quiet)
+    try:
+        with pytest.raises(ValueError, match=f"another evaluate .PID {os.getpid()}. is writing this output"):
+            run(folder, out)
+    finally:
+        lock.release()
+    assert len(told) == 1 and told[0][0].startswith("ValueError: another evaluate") and told[0][2] is None
+    for bad, error in (("1", TypeError), (-1, ValueError), (2, ValueError)):
+        with pytest.raises(error, match="rank"):
+            run(folder, out, rank=bad, world_size=2)
     # rank 0 removed its own shard and progress; rank 1's is rank 1's to remove (it was not in this group)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ddp.npz", "ddp.rank1-of-2.npz", "imgs", "one.npz"]
 
