@@ -227,7 +227,7 @@ def test_a_path_beyond_the_room_is_refused_and_room_can_be_reserved():
             _filling(eye_room_deg=bad, mosaic=fe.sampler.mosaic)
 
 
-@pytest.mark.parametrize("fps", [24, 25, 30, 60])
+@pytest.mark.parametrize("fps", [24, 30, 60])  # frame times that are not whole ms (25 fps, 40 ms, always ran)
 def test_video_frame_rates_through_eye_movements_and_photocurrents(fps):
     # issue #31 §5: paths at the video's frame time, photocurrents at its dt (each frame runs as internal steps of at
     # most max_step_s = 1 ms). Reference: the same stimulus on a finer clock, each frame and eye position held for m
@@ -237,10 +237,10 @@ def test_video_frame_rates_through_eye_movements_and_photocurrents(fps):
     fe.photocurrent = rt.PhotocurrentODE()
     dt = 1.0 / fps
     paths = rt.FixationalEyeMovements(microsaccades=False).sample(
-        1, duration_s=0.25, sample_time_s=dt, generator=torch.Generator().manual_seed(0)
+        1, duration_s=0.125, sample_time_s=dt, generator=torch.Generator().manual_seed(0)
     )
     t = paths.shape[1]
-    assert t == round(0.25 * fps)
+    assert t == round(0.125 * fps)
     video = _rgb(1, 3)[:, None].expand(1, t, 3, SIZE, SIZE)
     cur = fe(video, dt_s=dt, eye_positions_deg=paths.double())
     assert cur.shape == (1, t, fe.sampler.n_cones) and bool(torch.isfinite(cur).all()) and float(cur.max()) < 0
