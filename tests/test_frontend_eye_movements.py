@@ -227,14 +227,20 @@ def test_a_path_beyond_the_room_is_refused_and_room_can_be_reserved():
             _filling(eye_room_deg=bad, mosaic=fe.sampler.mosaic)
 
 
+@pytest.fixture(scope="module")
+def fe_photocurrent():
+    fe = build()
+    fe.photocurrent = rt.PhotocurrentODE()
+    return fe
+
+
 @pytest.mark.parametrize("fps", [24, 30, 60])  # frame times that are not whole ms (25 fps, 40 ms, always ran)
-def test_video_frame_rates_through_eye_movements_and_photocurrents(fps):
+def test_video_frame_rates_through_eye_movements_and_photocurrents(fps, fe_photocurrent):
     # issue #31 §5: paths at the video's frame time, photocurrents at its dt (each frame runs as internal steps of at
     # most max_step_s = 1 ms). Reference: the same stimulus on a finer clock, each frame and eye position held for m
     # steps of dt/m <= 1/3 ms, sampled at the shared times k dt (output[k] is at k dt). The bound: the integrator's
     # error at 1 ms steps, within 0.12% of the dark current (benchmarks/photocurrent.py), and 3x finer is converged
-    fe = build()
-    fe.photocurrent = rt.PhotocurrentODE()
+    fe = fe_photocurrent
     dt = 1.0 / fps
     paths = rt.FixationalEyeMovements(microsaccades=False).sample(
         1, duration_s=0.125, sample_time_s=dt, generator=torch.Generator().manual_seed(0)
