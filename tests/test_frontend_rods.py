@@ -73,8 +73,17 @@ def test_video_photocurrents_and_gradients():
     v = torch.rand(1, 6, 3, 24, 24, dtype=torch.float64, requires_grad=True)
     out = fe(v, dt_s=0.01)
     assert out.cones.shape[:2] == (1, 6) and out.rods.shape == (1, 6, fe.rod_sampler.n_rods)
-    # the display's mean luminance saturates the rods: under 2% of their 18.6 pA dark current is left
-    assert float(out.rods.detach().abs().max()) < 0.02 * 18.62
+    # the currents follow the rods' own rates: each rod's current lies between the rod preset's steady states
+    # (PhotocurrentODE.steady_state, an independent solve) at the rates of its brightest and dimmest frames (no slow
+    # feedback in the preset: no overshoot), to round-off; and the display's mean luminance (about 380 scotopic td)
+    # drives every rod past the preset's half-suppression rate (near 100 R*/s, tests/photocurrent)
+    with torch.no_grad():
+        rate = fe.rod_excitations(v[0].detach()) / fe.rod_sampler.integration_time_s  # (6, N) R*/s
+        _, dimmest = fe.rod_photocurrent.steady_state(rate.min(0).values)
+        _, brightest = fe.rod_photocurrent.steady_state(rate.max(0).values)
+    current = out.rods.detach()[0].abs()
+    assert bool((current <= dimmest.abs() + 1e-12).all()) and bool((current >= brightest.abs() - 1e-12).all())
+    assert float(rate.min()) > 2e2
     (out.cones.sum() + out.rods.sum()).backward()
     assert torch.isfinite(v.grad).all()
 

@@ -7,8 +7,8 @@ Rod quantal efficiency (isomerisations per photon at the retina, lens excluded: 
     q_n(\lambda) = \eta\,\big(1 - 10^{-D\,a(\lambda)}\big)\;10^{-M(e_n)\,\mu(\lambda)}
 
 with :math:`\eta = 2/3` (as the cones; Psychtoolbox's ``LivingHumanRod`` 'Generic' quantal efficiency),
-:math:`a` the Govardovskii et al. (2000) A1 template (α and β bands) at :math:`\lambda_\max = 495` nm, axial
-optical density :math:`D = 0.333` (Psychtoolbox ``LivingHumanRod``), and the macular pigment of the cones'
+:math:`a` the Govardovskii et al. (2000) A1 template (α and β bands) at :math:`\lambda_\max = 496.13` nm, axial
+optical density :math:`D = 0.2` (both fitted to V′(λ), below), and the macular pigment of the cones'
 sampler (:func:`~retinatorch.mosaic.macular_density`, the Lorentzian fit to Putnam & Bland 2014, unit-peak
 spectrum :math:`\mu`). The macular pigment lies in the Henle fibre layer in front of every photoreceptor at its
 location, so it filters the rods as the cones; Psychtoolbox's ``LivingHumanRod`` also includes it (its CIE
@@ -16,13 +16,50 @@ field-size density). Rods start outside the 0.35 mm rod-free zone (0.62°), wher
 (0.29 at 0.62°, 0.10 at 2°, 0.012 at 10°); ``vary_macular=False`` leaves it out (then every rod has the same
 spectrum: rank 1).
 
-Scotopic check (:func:`rod_corneal_sensitivity`): the lens (the optics' Stockman, Sharpe & Fach 1999 density)
-times the rhodopsin absorptance, in energy units and normalised to its peak, against the CIE 1951 V′(λ), which was
-measured in the periphery where the macular pigment is negligible (so without it): 400–700 nm at 1 nm, max
-:math:`|\Delta\log_{10}|` = 0.211, RMS 0.053 (the largest differences at 400 nm, where V′'s young observers
-have a clearer lens than the 32-year-old lens table, and at 700 nm); 420–680 nm: max 0.079, RMS 0.044. λmax was
-chosen at 1 nm steps in 491–500 nm for the smallest RMS (491 nm, Psychtoolbox's value with its CIE lens: RMS
-0.128 with this lens).
+Scotopic fit (#27 §7; :func:`rod_corneal_sensitivity`, reproduced by ``tools/fit_rod_scotopic.py``). At the cornea,
+in energy units, each normalised to its peak:
+
+.. math::
+
+    S(\lambda) \propto \lambda\,10^{-D_\mathrm{ocul}(\lambda, A)}\,\big(1 - 10^{-0.2\,a(\lambda;\,496.13)}\big),
+    \qquad A = 30\ \text{years}
+
+with :math:`D_\mathrm{ocul}` the CIE 170-1 ocular media density (:func:`retinatorch.observer.lens_density_cie2006`;
+A = 32 is the optics' Stockman, Sharpe & Fach 1999 lens), against colour-science's CIE 1951 V′(λ), a peripheral
+function (Wald's 1945 small target in the periphery, Crawford's 1949 20° field; observers under 30), so without the
+macular pigment. λmax, D and A minimise the largest :math:`|S - V'|` over 420–620 nm within the physiological box
+:data:`SCOTOPIC_FIT_BOUNDS` (λmax 493–507 nm, D 0.2–0.5, A 20–30 years). Result: λmax 496.13 nm (human rod MSP
+496.3 ± 2.3 nm, Dartnall, Bowmaker & Mollon 1983), D and A at the box's edges (0.2, 30 years).
+
+The issue asks for 0.03 of peak; the physiology cannot reach it. Max :math:`|S - V'|` over 420–620 nm (also the
+max over 400–700 nm):
+
+==================================================  ==============  ======
+model                                               max (where)     RMS
+==================================================  ==============  ======
+before #27: 495 nm, D 0.333, 32-year lens           0.081 (545 nm)  0.043
+the fit (shipped): 496.13 nm, D 0.2, 30-year lens   0.056 (476 nm)  0.031
+the fitted pigment behind the optics' 32-year lens  0.058 (545 nm)  0.031
+the fit at D 0.333 (λmax 494.9 nm)                  0.076 (545 nm)  0.043
+the fit at D 0.5 (λmax 493.4 nm)                    0.102 (465 nm)  0.059
+least squares instead of the largest difference     0.067 (476 nm)  0.029
+with macular pigment 0.019 (Wald's 8°)              0.051 (476 nm)  0.027
+with macular pigment 0.030 (Crawford's field)       0.047 (476 nm)  0.025
+Lamb (1995) template instead of Govardovskii's      0.051 (549 nm)  0.029
+unphysiological: D 0.001, lens factor f 0.57        0.033 (552 nm)  0.021
+unphysiological: D 0.001, f 0.49, macular 0.05      0.025 (445 nm)  0.015
+==================================================  ==============  ======
+
+Why: V′ is narrower than rhodopsin seen through any lens. Both flanks of S lie above V′ (476 and 545 nm) with the
+peaks matched; a lower D narrows the absorptance, and so the fit drives D to the box's lower edge; a denser lens
+cuts the blue flank, and so it drives the age to the upper edge, against V′'s young observers. Below 0.03 needs no
+self-screening (D → 0) with a lens of 57% of the 32-year age-dependent density (the CIE 170-1 formula's value near
+10 years, below its range; 0.76 at 20), or far more macular pigment than V′'s periphery has. The residual is the
+template's shape, not its parameters. In log10 units, over 400–700 nm: max 0.241 at 400 nm (V′ above S: V′'s lens is
+clearer still) and RMS 0.061, against 0.211 and 0.055 before; over 420–680 nm: max 0.077 (680 nm), against 0.079.
+The CIE S 026 rhodopic action spectrum equals V′ to 5e-8 and gives the same numbers. The change from 495 nm / D
+0.333 lowers rod excitations by 31.0–38.5% across 420–700 nm (−32.7% for D65 and −32.6% for illuminant A, behind the
+32-year lens at 10°): the lower D absorbs less.
 
 Sampling (as :class:`~retinatorch.mosaic.ConeMosaicSampling`, one receptor type):
 
@@ -39,6 +76,9 @@ References:
     Neurosci. 17, 509, doi:10.1017/S0952523800174036.
     CIE (1951) scotopic luminous efficiency; CIE 15:2018, doi:10.25039/TR.015.2018.
     Stockman, Sharpe & Fach (1999) Vision Res. 39, 2901, doi:10.1016/S0042-6989(98)00225-9.
+    CIE 170-1:2006 (the ocular media density with age; :mod:`retinatorch.observer`).
+    Dartnall, Bowmaker & Mollon (1983) Proc. R. Soc. Lond. B 220, 115, doi:10.1098/rspb.1983.0005 (rod λmax).
+    Lamb (1995) Vision Res. 35, 3083, doi:10.1016/0042-6989(95)00114-F.
     Psychtoolbox ``DefaultPhotoreceptors('LivingHumanRod')``; ISETBio ``s_humanRodAbsorptions`` (2.2 µm rods).
 
 Example:
@@ -65,7 +105,7 @@ from .. import _checks, diskcache
 from .._cache import DerivedCache, DerivedStateMixin
 from ..datasets.pigments import macular_unit_density
 from ..memory import check_memory
-from ..optics.pigments import lens_transmittance
+from ..observer import lens_density_cie2006
 from ..spectral import wavelength_weights_nm
 from .density import mm_per_deg
 from .pigment import PIGMENT, macular_density
@@ -91,14 +131,32 @@ __all__ = [
 
 @dataclass(frozen=True)
 class RodPigmentDefaults:
-    """Rhodopsin constants (module docstring), in one place."""
+    """Rhodopsin constants (module docstring), in one place.
 
-    lambda_max_nm: float = 495.0
-    axial_density: float = 0.333
+    ``lambda_max_nm``, ``axial_density`` and ``scotopic_observer_age_years`` are the fit of the rods' corneal
+    sensitivity to CIE 1951 V′(λ) (#27 §7; ``tools/fit_rod_scotopic.py``, module docstring): the largest
+    difference over :data:`SCOTOPIC_FIT_RANGE_NM` minimised over the physiological box :data:`SCOTOPIC_FIT_BOUNDS`
+    (Govardovskii et al. 2000 template, doi:10.1017/S0952523800174036; CIE 170-1 lens at age A, after Stockman,
+    Sharpe & Fach 1999, doi:10.1016/S0042-6989(98)00225-9). The fit gives λmax 496.13 nm (human rod MSP: 496.3 ± 2.3 nm,
+    Dartnall, Bowmaker & Mollon 1983), and D and A at the box's edges (0.2 and 30 years):
+    V′ is narrower than any physiological rod, and the residual, 0.056 of peak, stays above the issue's 0.03.
+    ``scotopic_observer_age_years`` is only the lens of :func:`rod_corneal_sensitivity` (V′'s observers); the
+    front end's rods see the optics' lens.
+    """
+
+    lambda_max_nm: float = 496.13  # was 495.0 (Psychtoolbox 491 nm with its CIE lens) before #27 §7
+    axial_density: float = 0.2  # was 0.333 (Psychtoolbox LivingHumanRod) before #27 §7
     peak_quantal_efficiency: float = 2.0 / 3.0
+    scotopic_observer_age_years: float = 30.0  # CIE 170-1 lens age of V′'s observers (under 30)
 
 
 ROD_PIGMENT = RodPigmentDefaults()
+#: The wavelengths (nm) over which the rods' corneal sensitivity is fitted to V′(λ) (#27 §7): the issue's 420–620 nm.
+SCOTOPIC_FIT_RANGE_NM = (420.0, 620.0)
+#: The physiological box of that fit: λmax (nm; human rhodopsin 493–507), axial optical density (0.2–0.5, the range
+#: assumed here; a specific density of about 0.016 per µm over 25–30 µm outer segments gives 0.4–0.5) and the age of
+#: V′'s observers (years; under 30, and 20 the start of the CIE 170-1 lens formula).
+SCOTOPIC_FIT_BOUNDS = ((493.0, 507.0), (0.2, 0.5), (20.0, 30.0))
 
 
 @dataclass(frozen=True)
@@ -171,12 +229,35 @@ def rod_quantal_efficiency(
     return q
 
 
-def rod_corneal_sensitivity(wavelengths_nm, defaults: RodPigmentDefaults = ROD_PIGMENT) -> torch.Tensor:
-    """The rods' corneal spectral sensitivity in energy units, peak 1 on ``wavelengths_nm``: lens transmittance ×
-    rhodopsin absorptance × λ, no macular pigment (the conditions of V′(λ); module docstring for how close)."""
+def rod_corneal_sensitivity(
+    wavelengths_nm, defaults: RodPigmentDefaults = ROD_PIGMENT, *, age_years: float | None = None
+) -> torch.Tensor:
+    r"""The rods' corneal spectral sensitivity in energy units, peak 1 on ``wavelengths_nm``, in the conditions of
+    CIE 1951 V′(λ) (no macular pigment; module docstring for how close it comes):
+
+    .. math:: S(\lambda) \propto \lambda\,10^{-D_\mathrm{ocul}(\lambda, A)}\,\big(1 - 10^{-D\,a(\lambda)}\big)
+
+    Args:
+        wavelengths_nm: ``(L,)`` wavelengths, nm (390–830).
+        defaults: the rhodopsin constants (λmax and D of the template :math:`a`).
+        age_years: the observer's age A for the CIE 170-1 ocular media density
+            (:func:`retinatorch.observer.lens_density_cie2006`, 20–80 years); None: the defaults'
+            ``scotopic_observer_age_years`` (30, V′'s young observers). 32 gives the optics' Stockman, Sharpe &
+            Fach (1999) lens.
+
+    Returns:
+        ``(L,)`` float64.
+
+    Example:
+        >>> import torch
+        >>> wl = torch.arange(400.0, 701.0)
+        >>> float(wl[rod_corneal_sensitivity(wl).argmax()])
+        508.0
+    """
     wl = torch.as_tensor(wavelengths_nm, dtype=torch.float64)
+    age = defaults.scotopic_observer_age_years if age_years is None else age_years
     absorptance = 1 - 10.0 ** (-defaults.axial_density * govardovskii_a1_absorbance(wl, defaults.lambda_max_nm))
-    s = lens_transmittance(wl) * absorptance * wl
+    s = 10.0 ** -lens_density_cie2006(wl, age) * absorptance * wl
     return s / s.max()
 
 
