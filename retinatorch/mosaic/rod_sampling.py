@@ -39,7 +39,7 @@ model                                               max (where)     RMS
 ==================================================  ==============  ======
 before #27: 495 nm, D 0.333, 32-year lens           0.081 (545 nm)  0.043
 the fit (shipped): 496.13 nm, D 0.2, 30-year lens   0.056 (476 nm)  0.031
-the fitted pigment behind the optics' 32-year lens  0.058 (545 nm)  0.031
+the fitted pigment behind the optics' 32-year lens  0.059 (545 nm)  0.031
 the fit at D 0.333 (λmax 494.9 nm)                  0.076 (545 nm)  0.043
 the fit at D 0.5 (λmax 493.4 nm)                    0.102 (465 nm)  0.059
 least squares instead of the largest difference     0.067 (476 nm)  0.029
