@@ -4,8 +4,8 @@ The chapter (Wandell, Brainard & Cottaris 2022, section 4.1) notes that ISETBio 
 their excitations. Here: (a) a 0.4°×0.4° patch at 10° on the horizontal meridian, cones (L red, M green, S blue)
 drawn as the rod-intrusion-adjusted discs the rods keep out of, with the rods (grey) generated in their gaps at the
 Curcio et al. (1990) density, and a 0.08° zoomed inset, all apertures to scale; (b) the rods' corneal sensitivity
-(30-year lens × Govardovskii rhodopsin, λmax 496.13 nm, density 0.2, fitted to V′(λ): #27 §7) against the CIE 1951
-V′(λ), and the Stockman-Sharpe L and M cone fundamentals' sum against V(λ) for comparison, each normalised to its
+(30-year lens × Govardovskii rhodopsin, λmax 494.86 nm fitted to V′(λ) (#27 §7), density 0.333) against the CIE
+1951 V′(λ), and the Stockman-Sharpe L and M cone fundamentals' sum against V(λ) for comparison, each normalised to its
 peak; (c) the rod photocurrent (``PhotocurrentODE("rod")``) to one isomerisation against the foveal cone's, with
 Baylor, Nunn & Schnapf (1984)'s macaque rod values marked. Writes ``outputs/10_rods.png``. Runs in a few seconds on
 a CPU.

@@ -6,60 +6,69 @@ Rod quantal efficiency (isomerisations per photon at the retina, lens excluded: 
 
     q_n(\lambda) = \eta\,\big(1 - 10^{-D\,a(\lambda)}\big)\;10^{-M(e_n)\,\mu(\lambda)}
 
-with :math:`\eta = 2/3` (as the cones; Psychtoolbox's ``LivingHumanRod`` 'Generic' quantal efficiency),
-:math:`a` the Govardovskii et al. (2000) A1 template (α and β bands) at :math:`\lambda_\max = 496.13` nm, axial
-optical density :math:`D = 0.2` (both fitted to V′(λ), below), and the macular pigment of the cones'
-sampler (:func:`~retinatorch.mosaic.macular_density`, the Lorentzian fit to Putnam & Bland 2014, unit-peak
-spectrum :math:`\mu`). The macular pigment lies in the Henle fibre layer in front of every photoreceptor at its
-location, so it filters the rods as the cones; Psychtoolbox's ``LivingHumanRod`` also includes it (its CIE
-field-size density). Rods start outside the 0.35 mm rod-free zone (0.62°), where it is already below its peak
-(0.29 at 0.62°, 0.10 at 2°, 0.012 at 10°); ``vary_macular=False`` leaves it out (then every rod has the same
-spectrum: rank 1).
+with :math:`\eta = 2/3` (as the cones; Psychtoolbox's ``LivingHumanRod`` 'Generic' quantal efficiency), :math:`a` the
+Govardovskii et al. (2000) A1 template (α and β bands) at :math:`\lambda_\max = 494.86` nm (fitted to V′(λ), below),
+axial optical density :math:`D = 0.333` (Psychtoolbox ``LivingHumanRod``), and the macular pigment of the cones' sampler
+(:func:`~retinatorch.mosaic.macular_density`, the Lorentzian fit to Putnam & Bland 2014, unit-peak spectrum
+:math:`\mu`). The macular pigment lies in the Henle fibre layer in front of every photoreceptor at its location, so it
+filters the rods as the cones; Psychtoolbox's ``LivingHumanRod`` also includes it (its CIE field-size density). Rods
+start outside the 0.35 mm rod-free zone (0.62°), where it is already below its peak (0.29 at 0.62°, 0.10 at 2°, 0.012 at
+10°); ``vary_macular=False`` leaves it out (then every rod has the same spectrum: rank 1).
 
 Scotopic fit (#27 §7; :func:`rod_corneal_sensitivity`, reproduced by ``tools/fit_rod_scotopic.py``). At the cornea,
 in energy units, each normalised to its peak:
 
 .. math::
 
-    S(\lambda) \propto \lambda\,10^{-D_\mathrm{ocul}(\lambda, A)}\,\big(1 - 10^{-0.2\,a(\lambda;\,496.13)}\big),
+    S(\lambda) \propto \lambda\,10^{-D_\mathrm{ocul}(\lambda, A)}\,\big(1 - 10^{-0.333\,a(\lambda;\,494.86)}\big),
     \qquad A = 30\ \text{years}
 
 with :math:`D_\mathrm{ocul}` the CIE 170-1 ocular media density (:func:`retinatorch.observer.lens_density_cie2006`;
 A = 32 is the optics' Stockman, Sharpe & Fach 1999 lens), against colour-science's CIE 1951 V′(λ), a peripheral
 function (Wald's 1945 small target in the periphery, Crawford's 1949 20° field; observers under 30), so without the
-macular pigment. λmax, D and A minimise the largest :math:`|S - V'|` over 420–620 nm within the physiological box
-:data:`SCOTOPIC_FIT_BOUNDS` (λmax 493–507 nm, D 0.2–0.5, A 20–30 years). Result: λmax 496.13 nm (human rod MSP
-496.3 ± 2.3 nm, Dartnall, Bowmaker & Mollon 1983), D and A at the box's edges (0.2, 30 years).
+macular pigment. D stays at Psychtoolbox's 0.333; λmax and A minimise the largest :math:`|S - V'|` over 420–620 nm
+within the physiological box :data:`SCOTOPIC_FIT_BOUNDS` (λmax 493–507 nm, A 20–30 years). Result: λmax 494.86 nm
+(human rod MSP 496.3 ± 2.3 nm, Dartnall, Bowmaker & Mollon 1983), A at the box's edge (30 years), a residual of
+0.076 of peak (S above V′ at 466 and 545 nm, equal), RMS 0.043; the same 0.076 over 400–700 nm.
 
 The issue asks for 0.03 of peak; the physiology cannot reach it. Max :math:`|S - V'|` over 420–620 nm (also the
 max over 400–700 nm):
 
-==================================================  ==============  ======
-model                                               max (where)     RMS
-==================================================  ==============  ======
-before #27: 495 nm, D 0.333, 32-year lens           0.081 (545 nm)  0.043
-the fit (shipped): 496.13 nm, D 0.2, 30-year lens   0.056 (476 nm)  0.031
-the fitted pigment behind the optics' 32-year lens  0.059 (545 nm)  0.031
-the fit at D 0.333 (λmax 494.9 nm)                  0.076 (545 nm)  0.043
-the fit at D 0.5 (λmax 493.4 nm)                    0.102 (465 nm)  0.059
-least squares instead of the largest difference     0.067 (476 nm)  0.029
-with macular pigment 0.019 (Wald's 8°)              0.051 (476 nm)  0.027
-with macular pigment 0.030 (Crawford's field)       0.047 (476 nm)  0.025
-Lamb (1995) template instead of Govardovskii's      0.051 (549 nm)  0.029
-unphysiological: D 0.001, lens factor f 0.57        0.033 (552 nm)  0.021
-unphysiological: D 0.001, f 0.49, macular 0.05      0.025 (445 nm)  0.015
-==================================================  ==============  ======
+====================================================  ==============  ======
+model                                                 max (where)     RMS
+====================================================  ==============  ======
+before #27: 495 nm, D 0.333, 32-year lens             0.081 (545 nm)  0.043
+shipped: D 0.333 held, λmax 494.86 nm, 30-year lens   0.076 (466 nm)  0.043
+the shipped pigment behind the optics' 32-year lens   0.079 (545 nm)  0.042
+D 0.333 and the optics' 32-year lens (λmax 494.6)     0.074 (466 nm)  0.041
+D 0.333, least squares (λmax 493.7 nm)                0.089 (466 nm)  0.041
+D fitted too (496.13 nm, D 0.2, 30-year lens)         0.056 (476 nm)  0.031
+the fit at D 0.25 (λmax 495.6 nm)                     0.063 (476 nm)  0.035
+the fit at D 0.5 (λmax 493.4 nm)                      0.102 (465 nm)  0.059
+D fitted, least squares                               0.067 (476 nm)  0.029
+D fitted, macular pigment 0.019 (Wald's 8°)           0.051 (476 nm)  0.027
+D fitted, macular pigment 0.030 (Crawford's field)    0.047 (476 nm)  0.025
+D fitted, Lamb (1995) template                        0.051 (549 nm)  0.029
+unphysiological: D 0.001, lens factor f 0.57          0.033 (552 nm)  0.021
+unphysiological: D 0.001, f 0.49, macular 0.05        0.025 (445 nm)  0.015
+====================================================  ==============  ======
 
-Why: V′ is narrower than rhodopsin seen through any lens. Both flanks of S lie above V′ (476 and 545 nm) with the
-peaks matched; a lower D narrows the absorptance, and so the fit drives D to the box's lower edge; a denser lens
-cuts the blue flank, and so it drives the age to the upper edge, against V′'s young observers. Below 0.03 needs no
-self-screening (D → 0) with a lens of 57% of the 32-year age-dependent density (the CIE 170-1 formula's value near
-10 years, below its range; 0.76 at 20), or far more macular pigment than V′'s periphery has. The residual is the
-template's shape, not its parameters. In log10 units, over 400–700 nm: max 0.241 at 400 nm (V′ above S: V′'s lens is
-clearer still) and RMS 0.061, against 0.211 and 0.055 before; over 420–680 nm: max 0.077 (680 nm), against 0.079.
-The CIE S 026 rhodopic action spectrum equals V′ to 5e-8 and gives the same numbers. The change from 495 nm / D
-0.333 lowers rod excitations by 31.0–38.5% across 420–700 nm (−32.7% for D65 and −32.6% for illuminant A, behind the
-32-year lens at 10°): the lower D absorbs less.
+Why: V′ is narrower than rhodopsin seen through any lens. Both flanks of S lie above V′ with the peaks matched; a
+lower D narrows the absorptance, and so a fit of D goes to the box's lower edge; a denser lens cuts the blue flank,
+and so the age goes to the upper edge, against V′'s young observers. Below 0.03 needs no self-screening (D → 0)
+with a lens of 57% of the 32-year age-dependent density (the CIE 170-1 formula's value near 10 years, below its
+range; 0.76 at 20), or far more macular pigment than V′'s periphery has. The residual is the template's shape, not
+its parameters.
+
+The trade, and why D is held: the full fit (D 0.2) gains 0.020 of peak in shape but lowers the rods' excitations by
+31.0–38.5% across 420–700 nm (−32.7% for D65, −32.6% for illuminant A), since the thinner pigment absorbs less,
+and moves the absolute rate away from Makous's calibration of about 4.3 R* per rod per second per scotopic troland:
+at 507 nm through a 1 mm² pupil (the optics' 17.19 mm focal length and 32-year lens), a 1.78 µm rod at 10° gets
+3.16 R*/s with D 0.333 and 2.18 with D 0.2 (4.82 and 3.33 for the 2.2 µm rods from 15°). With D held, the change
+from 495 nm is small: rod excitations change by −1.5% to +0.3% across 420–700 nm (−0.13% for D65, −0.26% for
+illuminant A, behind the 32-year lens at 10°). In log10 units, over 400–700 nm: max 0.189 at 400 nm (V′ above S:
+V′'s lens is clearer still) and RMS 0.055, against 0.211 and 0.055 before; over 420–680 nm: max 0.075 (680 nm),
+against 0.079. The CIE S 026 rhodopic action spectrum equals V′ to 5e-8 and gives the same numbers.
 
 Sampling (as :class:`~retinatorch.mosaic.ConeMosaicSampling`, one receptor type):
 
@@ -133,19 +142,21 @@ __all__ = [
 class RodPigmentDefaults:
     """Rhodopsin constants (module docstring), in one place.
 
-    ``lambda_max_nm``, ``axial_density`` and ``scotopic_observer_age_years`` are the fit of the rods' corneal
-    sensitivity to CIE 1951 V′(λ) (#27 §7; ``tools/fit_rod_scotopic.py``, module docstring): the largest
-    difference over :data:`SCOTOPIC_FIT_RANGE_NM` minimised over the physiological box :data:`SCOTOPIC_FIT_BOUNDS`
-    (Govardovskii et al. 2000 template, doi:10.1017/S0952523800174036; CIE 170-1 lens at age A, after Stockman,
-    Sharpe & Fach 1999, doi:10.1016/S0042-6989(98)00225-9). The fit gives λmax 496.13 nm (human rod MSP: 496.3 ± 2.3 nm,
-    Dartnall, Bowmaker & Mollon 1983), and D and A at the box's edges (0.2 and 30 years):
-    V′ is narrower than any physiological rod, and the residual, 0.056 of peak, stays above the issue's 0.03.
-    ``scotopic_observer_age_years`` is only the lens of :func:`rod_corneal_sensitivity` (V′'s observers); the
-    front end's rods see the optics' lens.
+    ``lambda_max_nm`` and ``scotopic_observer_age_years`` are the fit of the rods' corneal sensitivity to CIE 1951
+    V′(λ) (#27 §7; ``tools/fit_rod_scotopic.py``, module docstring) with ``axial_density`` held at Psychtoolbox's
+    0.333: the largest difference over :data:`SCOTOPIC_FIT_RANGE_NM` minimised over λmax and A within the
+    physiological box :data:`SCOTOPIC_FIT_BOUNDS` (Govardovskii et al. 2000 template,
+    doi:10.1017/S0952523800174036; CIE 170-1 lens at age A, after Stockman, Sharpe & Fach 1999,
+    doi:10.1016/S0042-6989(98)00225-9). The fit gives λmax 494.86 nm (human rod MSP: 496.3 ± 2.3 nm, Dartnall,
+    Bowmaker & Mollon 1983) and A at the box's edge (30 years); the residual, 0.076 of peak, stays above the
+    issue's 0.03, which no physiological rod reaches. D is not fitted: fitting it too goes to the box's lower edge,
+    0.2, for 0.056, and cuts the rods' excitations by a third, away from the absolute calibration (module
+    docstring). ``scotopic_observer_age_years`` is only the lens of :func:`rod_corneal_sensitivity` (V′'s
+    observers); the front end's rods see the optics' lens.
     """
 
-    lambda_max_nm: float = 496.13  # was 495.0 (Psychtoolbox 491 nm with its CIE lens) before #27 §7
-    axial_density: float = 0.2  # was 0.333 (Psychtoolbox LivingHumanRod) before #27 §7
+    lambda_max_nm: float = 494.86  # was 495.0 (Psychtoolbox 491 nm with its CIE lens) before #27 §7
+    axial_density: float = 0.333  # Psychtoolbox LivingHumanRod; held, not fitted (#27 §7: the excitations)
     peak_quantal_efficiency: float = 2.0 / 3.0
     scotopic_observer_age_years: float = 30.0  # CIE 170-1 lens age of V′'s observers (under 30)
 
@@ -252,7 +263,7 @@ def rod_corneal_sensitivity(
         >>> import torch
         >>> wl = torch.arange(400.0, 701.0)
         >>> float(wl[rod_corneal_sensitivity(wl).argmax()])
-        508.0
+        509.0
     """
     wl = torch.as_tensor(wavelengths_nm, dtype=torch.float64)
     age = defaults.scotopic_observer_age_years if age_years is None else age_years

@@ -207,8 +207,9 @@ class TestRodSampling:
         # #27 section 7. The layer's corneal sensitivity: its public per-rod quantal efficiency (vary_macular=False:
         # V'(lambda) is a peripheral function) x the CIE 170-1 lens of V''s young observers (30 years, the fit's
         # age; lens_density_cie2006) x lambda (energy units), peak 1, against colour-science's CIE 1951 V'(lambda).
-        # The issue asks for 0.03 of peak over 420-620 nm; the physiology cannot reach it (next test), so the bound
-        # is the documented residual of the fit, 0.0558 at 476 nm (module docstring), rounded up to 0.056.
+        # The issue asks for 0.03 of peak over 420-620 nm; the physiology cannot reach it (next test), and the axial
+        # density is held at Psychtoolbox's 0.333 (the absolute calibration), so the bound is the documented residual
+        # of the fit of lambda_max and age with D held, 0.0760 at 466 and 545 nm (module docstring), to 1e-4.
         _, rods = patch
         few = rt.RodMosaic(rods.positions_deg[:64], rods.aperture_diameter_um[:64], rods.eccentricity_deg[:64])
         wl = SCOTOPIC_WL
@@ -221,11 +222,11 @@ class TestRodSampling:
         vp = _v_prime(wl)
         for reference in (vp, alpha_opic_action_spectra(wl)[:, 3]):  # V' and CIE S 026's rhodopic
             d = corneal - reference
-            assert float(d[inner].abs().max()) < 0.056 and float(d.abs().max()) < 0.056
-            assert float(d[inner].pow(2).mean().sqrt()) < 0.031  # RMS 0.0307
-        # and no better than documented (0.0558): the bound above is the residual, not slack around it (before #27,
+            assert float(d[inner].abs().max()) < 0.0761 and float(d.abs().max()) < 0.0761
+            assert float(d[inner].pow(2).mean().sqrt()) < 0.043  # RMS 0.0426
+        # and no better than documented (0.0760): the bound above is the residual, not slack around it (before #27,
         # with 495 nm, D 0.333 and the 32-year lens, the same measure was 0.081 at 545 nm)
-        assert 0.0555 < float((corneal - vp)[inner].abs().max())
+        assert 0.0759 < float((corneal - vp)[inner].abs().max())
         # the public check function is this quantity; age_years=32 puts it behind the optics' Stockman, Sharpe &
         # Fach (1999) lens, the one the front end's rods see; an age outside CIE 170-1's 20-80 years is refused
         torch.testing.assert_close(rod_corneal_sensitivity(wl), corneal, rtol=1e-12, atol=1e-15)
@@ -233,25 +234,28 @@ class TestRodSampling:
         torch.testing.assert_close(rod_corneal_sensitivity(wl, age_years=32), behind_optics / behind_optics.max())
         with pytest.raises(ValueError, match="age_years"):
             rod_corneal_sensitivity(wl, age_years=15)
-        # in log10 (the measure before #27; the fit is linear over 420-620 nm): max 0.2411 over 400-700 nm (at 400,
-        # where V''s young lens is clearest), RMS 0.0606; 0.0771 over 420-680 nm (at 680); bounds at the next digit
+        # in log10 (the measure before #27; the fit is linear over 420-620 nm): max 0.1894 over 400-700 nm (at 400,
+        # where V''s young lens is clearest), RMS 0.0553; 0.0752 over 420-680 nm (at 680); bounds at the next digit
         dlog = torch.log10(corneal) - torch.log10(vp)
-        assert float(dlog.abs().max()) < 0.242 and float(dlog.pow(2).mean().sqrt()) < 0.061
-        assert float(dlog[(wl >= 420) & (wl <= 680)].abs().max()) < 0.078
+        assert float(dlog.abs().max()) < 0.190 and float(dlog.pow(2).mean().sqrt()) < 0.056
+        assert float(dlog[(wl >= 420) & (wl <= 680)].abs().max()) < 0.076
 
     def test_scotopic_residual_is_the_physiology(self):
         # #27 section 7, why the residual stands: over the physiological box (lambda_max 493-507 nm, human rod
         # axial density 0.2-0.5, V''s observers' lens at 20-30 years) no choice reaches 0.03 of V'. A grid
         # (0.25 nm, 0.025, 1 year), independent of tools/fit_rod_scotopic.py's optimiser: its best max |d| over
         # 420-620 nm is above 0.05 (the residual moves by < 0.005 within a half step, so nothing between the grid
-        # points reaches 0.03 either), it lies at the box's D = 0.2 edge and within a step of its age-30 edge and of
-        # the shipped lambda_max, and the shipped defaults do at least as well as every grid point (they are the
-        # fit's optimum, not an arbitrary point of the box).
+        # points reaches 0.03 either), at the box's D = 0.2 edge. The shipped defaults hold D at Psychtoolbox's 0.333
+        # (a third more excitations than D = 0.2) and fit lambda_max and age: on the grid's D = 0.333 slice, its best
+        # point lies within a step of the shipped lambda_max and of the age-30 edge, and the shipped defaults do at
+        # least as well as every point of that slice (they are the optimum with D held, not an arbitrary point).
         wl = SCOTOPIC_WL
         inner = (wl >= 420) & (wl <= 620)
         vp = _v_prime(wl)
         lm = torch.arange(493.0, 507.01, 0.25, dtype=torch.float64)
-        dens = torch.arange(0.2, 0.5001, 0.025, dtype=torch.float64)
+        dens = torch.cat(
+            [torch.arange(0.2, 0.5001, 0.025, dtype=torch.float64), torch.tensor([0.333], dtype=torch.float64)]
+        )
         ages = torch.arange(20.0, 30.01, 1.0, dtype=torch.float64)
         a = torch.stack([rt.mosaic.govardovskii_a1_absorbance(wl, float(v)) for v in lm])  # (K, L)
         d1, d2 = rt.observer.ocular_density_components(wl)  # CIE 170-1: D_ocul(A) = D1 f(A) + D2
@@ -264,10 +268,14 @@ class TestRodSampling:
         k, j, i = np.unravel_index(int(worst.argmin()), tuple(worst.shape))
         assert best > 0.05
         assert float(dens[j]) == pytest.approx(0.2) and float(ages[i]) >= 29.0  # grid best: 496.25 nm, 29 y, 0.0565
-        assert abs(float(lm[k]) - ROD_PIGMENT.lambda_max_nm) <= 0.25
-        assert (ROD_PIGMENT.axial_density, ROD_PIGMENT.scotopic_observer_age_years) == (0.2, 30.0)
+        assert (ROD_PIGMENT.axial_density, ROD_PIGMENT.scotopic_observer_age_years) == (0.333, 30.0)
+        held = worst[:, -1]  # (K, A), D = 0.333
+        k, i = np.unravel_index(int(held.argmin()), tuple(held.shape))
+        assert abs(float(lm[k]) - ROD_PIGMENT.lambda_max_nm) <= 0.25 and float(ages[i]) >= 29.0
         shipped = float((rod_corneal_sensitivity(wl) - vp)[inner].abs().max())
-        assert shipped <= best + 1e-6
+        assert shipped <= float(held.min()) + 1e-6
+        # the trade: the shipped shape is 0.02 of peak worse than the box's best (module docstring's table)
+        assert 0.015 < shipped - best < 0.025
 
     def test_uniform_field_analytic(self, sampler):
         # a uniform irradiance E(lambda): n_k = t A_k sum_l E q_k Dl exactly (the apertures' weights sum to 1)
