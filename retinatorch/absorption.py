@@ -20,9 +20,10 @@ References:
 Example:
     >>> import torch
     >>> from retinatorch.absorption import absorptance, transmittance
-    >>> round(float(absorptance(torch.tensor(0.5), torch.tensor(1.0))), 6)  # 1 - 10^-0.5
+    >>> one = torch.tensor(1.0, dtype=torch.float64)
+    >>> round(float(absorptance(0.5 * one, one)), 6)  # 1 - 10^-0.5
     0.683772
-    >>> float(transmittance(torch.tensor(2.0), torch.tensor(0.5)))
+    >>> round(float(transmittance(2.0 * one, 0.5 * one)), 12)  # 10^-1
     0.1
 """
 
