@@ -67,10 +67,6 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def __dir__():
-    return sorted(set(globals()) | set(_MOVED_TO_COLORIMETRY))
-
-
 def wavelengths_nm(start: float, stop: float, step: float) -> torch.Tensor:
     """A uniform wavelength grid from ``start`` to ``stop`` inclusive.
 
