@@ -69,6 +69,10 @@ from .mosaic import ConeMosaic, ConeMosaicSampling, FixationalEyeMovements, Mosa
 from .mosaic import RodMosaic, RodSampling, rod_density_per_mm2
 from .mosaic import MelanopsinSampling
 
+# Midget retinal ganglion cells (Watson 2014; Croner & Kaplan 1995)
+from . import rgc
+from .rgc import MidgetRGCLayer, MidgetRGCLayerDefaults, MidgetRGCMosaic, watson_mrgc_density, watson_mrgc_spacing_deg
+
 # The individual observer (CIE 170-1:2006; Asano et al. 2016)
 from . import observer
 from .observer import Observer, ObserverDefaults, cie2006_fundamentals
@@ -153,6 +157,13 @@ __all__ = [
     "RodSampling",
     "rod_density_per_mm2",
     "MelanopsinSampling",
+    # midget retinal ganglion cells
+    "rgc",
+    "watson_mrgc_density",
+    "watson_mrgc_spacing_deg",
+    "MidgetRGCMosaic",
+    "MidgetRGCLayer",
+    "MidgetRGCLayerDefaults",
     # the individual observer
     "observer",
     "Observer",

@@ -53,6 +53,7 @@ from .optics import FieldOptics, WavefrontOptics, WavefrontOpticsDefaults
 from .optics.shift import shift_phase
 from .optics.wavefront_optics import irfft2_cropped
 from .photocurrent import PhotocurrentODE, PhotocurrentParams
+from .rgc import MidgetRGCLayer, MidgetRGCMosaic
 from .scene import DisplayToSpectral
 from .spectral import wavelengths_nm as _grid
 
@@ -324,6 +325,8 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             excitation, in Poisson standard deviations at the mosaic's mean excitation of the display's white
             (:class:`QERankChoice`): the low-rank path then uses the smallest rank within it. None (default here;
             :meth:`human` defaults to :attr:`FrontEndDefaults.qe_error_budget_sd`) or 0: the sampler's full rank.
+        rgc: optional :class:`~retinatorch.rgc.MidgetRGCLayer` over the sampler's cones: :meth:`forward` then returns
+            its responses (issue #28).
 
     Shape:
         ``forward(rgb)``: ``(B, P, H, W)`` -> ``(B, N)`` excitations per integration time.
@@ -343,6 +346,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         rod_sampler: RodSampling | None = None,
         rod_photocurrent: PhotocurrentODE | None = None,
         qe_error_budget_sd: float | None = None,
+        rgc: MidgetRGCLayer | None = None,
     ):
         super().__init__()
         for name, obj, cls in (
@@ -414,6 +418,8 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         self.augment = self._check_augment(augment)
         #: the rods' sampler (:class:`~retinatorch.mosaic.RodSampling`) and photocurrent, or None
         self.rod_sampler, self.rod_photocurrent = self._check_rods(rod_sampler, rod_photocurrent)
+        #: the midget RGC layer (:class:`~retinatorch.rgc.MidgetRGCLayer`) fed by the cones' output, or None (#28)
+        self.rgc = self._check_rgc(rgc)
         # the effective kernels' OTFs derive from the stages' state: they live in this cache, keyed on the
         # stages' derived tensors (rebuilt when a stage's buffer changes or a stage is replaced)
         self._derived = DerivedCache()
@@ -697,6 +703,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         subtract_central_refraction: bool | None = None,
         qe_error_budget_sd: float | None = None,
         params: FrontEndDefaults | None = None,
+        rgc: str | None = None,
     ) -> FrontEnd:
         """A consistent standard human front end in one call.
 
@@ -750,12 +757,20 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         ``subtract_central_refraction`` (None: ISETBio's per-subject lists) go to the subject's optics
         (:meth:`~retinatorch.optics.FieldOptics.from_polans`).
 
+        ``rgc="midget"`` (issue #28) adds the ON and OFF midget RGCs over the cone mosaic
+        (:meth:`~retinatorch.rgc.MidgetRGCMosaic.generate`, same seed) and their
+        :class:`~retinatorch.rgc.MidgetRGCLayer` (its defaults): the front end then returns their responses
+        ``(B, M)`` / ``(B, T, M)`` from every path, after the augmentations, from the cones' excitations (images) or
+        photocurrents (videos with a photocurrent stage). None (default): the cones' output.
+
         Every argument left None takes its stage's default (:class:`~retinatorch.optics.WavefrontOpticsDefaults`,
         :class:`~retinatorch.mosaic.ConeMosaicSamplingDefaults`, :class:`~retinatorch.mosaic.ConeMosaicDefaults`)
         or, for the display and the wavelength grid, ``params`` (:class:`FrontEndDefaults`).
         """
         if not isinstance(rods, bool):
             raise TypeError(f"rods must be True or False, got {rods!r} ({type(rods).__name__})")
+        if rgc not in (None, "midget"):
+            raise ValueError(f"rgc must be None or 'midget', got {rgc!r}")
         if params is None:
             params = DEFAULTS
         if not isinstance(params, FrontEndDefaults):
@@ -977,6 +992,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             rod_sampler=rod_sampler,
             rod_photocurrent=rod_pc,
             qe_error_budget_sd=params.qe_error_budget_sd if qe_error_budget_sd is None else qe_error_budget_sd,
+            rgc=None if rgc is None else MidgetRGCLayer(MidgetRGCMosaic.generate(mosaic, seed=seed)),
         )
         #: with ``zone_spacing_deg="auto"``, the choice (:class:`~retinatorch.shift_invariance.ZoneSpacingChoice`:
         #: the spacing and each tried spacing's measured zoning error); else None
@@ -1557,7 +1573,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             )
             exc = self.sampler.add_noise(mean, generator)
             exc = exc.reshape(*rgb.shape[: rgb.ndim - 3], exc.shape[-1])
-            out = exc if not video else self._video_output(exc, dt_s)
+            out = self._rgc_output(exc if not video else self._video_output(exc, dt_s), dt_s, generator)
             return (out, None) if return_params else out
         if augmenting:
             noise_gen = noise_generator(generator, self.sampler)
@@ -1570,10 +1586,28 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             b, t = rgb.shape[:2]
             exc = self.excitations(rgb.reshape(b * t, *rgb.shape[2:]), generator=generator)
             exc = exc.reshape(b, t, exc.shape[-1])
-        out = exc if not video else self._video_output(exc, dt_s)
+        out = self._rgc_output(exc if not video else self._video_output(exc, dt_s), dt_s, generator)
         if self.rod_sampler is not None:
             out = ReceptorResponses(out, self._rod_output(rgb, dt_s, generator))
         return (out, params) if return_params else out
+
+    def _check_rgc(self, rgc):
+        """The midget RGC layer checked against the cones (None without one)."""
+        if rgc is None:
+            return None
+        if not isinstance(rgc, MidgetRGCLayer):
+            raise TypeError(f"rgc must be a MidgetRGCLayer or None, got {type(rgc).__name__}")
+        n = self.sampler.positions_deg.shape[0]
+        if rgc.n_cones != n:
+            raise ValueError(f"the rgc layer pools {rgc.n_cones} cones, the sampler has {n}")
+        if self.rod_sampler is not None:
+            raise ValueError("a front end with rods takes no rgc layer yet")
+        return rgc
+
+    def _rgc_output(self, out: torch.Tensor, dt_s, generator):
+        """The cones' output (excitations or photocurrents) through the midget RGC layer, if any (#28): every path
+        of :meth:`forward` (static, video, moving eye, augmented) ends here."""
+        return out if self.rgc is None else self.rgc(out, dt_s=dt_s, generator=generator)
 
     def _video_output(self, exc: torch.Tensor, dt_s):
         if self.photocurrent is None:
