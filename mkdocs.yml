@@ -15,12 +15,14 @@ nav:
   - Conventions: conventions.md
   - Examples: examples.md
   - Design notes: design.md
+  - Midget RGCs: rgc.md
   - API reference:
       - Spectral core, colorimetry, α-opic quantities, observers and units: reference/spectral.md
       - Scenes and displays: reference/scene.md
       - Optics: reference/optics.md
       - Receptor mosaics (cones, rods, melanopsin): reference/mosaic.md
       - Photocurrent: reference/photocurrent.md
+      - Midget retinal ganglion cells: reference/rgc.md
       - Front end: reference/frontend.md
       - Augmentation: reference/augmentation.md
       - Batch evaluation: reference/evaluate.md

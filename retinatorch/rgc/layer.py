@@ -163,6 +163,8 @@ class MidgetRGCLayer(nn.Module):
         for name in learnable:
             _checks.check_choice(name, "learnable", LEARNABLE)
         self.learnable = learnable
+        #: the :class:`~retinatorch.rgc.MidgetRGCMosaic` the layer was built on (its positions, polarity, radii)
+        self.mosaic = mrgc_mosaic
         self.n_cones, self.n_cells = mrgc_mosaic.n_cones, mrgc_mosaic.n_cells
         self.n_nodes = mrgc_mosaic.surround_node_positions_deg.shape[0]
         for prefix, t in (("center", mrgc_mosaic.center_weights), ("pool", mrgc_mosaic.surround_pool_weights)):

@@ -32,8 +32,8 @@ Algorithm (:meth:`MidgetRGCMosaic.generate`):
    nodes* (a second clustering of the cones, at a spacing of ``surround_node_spacing`` :math:`R_s`; each node
    the area-weighted mean of its cones), and each cell weights the nodes within reach. ``surround_weights`` is
    their product, ``surround_pool_weights @ surround_node_weights``, exactly.
-   **Cone-type selectivity: none by default** (as ISETBio's mRGCMosaic, and the evidence for mixed surrounds in
-   primate midget cells): ``surround_cone_types`` names the types that feed the surround (default L, M and S).
+   **Cone-type selectivity: none by default**: ``surround_cone_types`` names the types that feed the surround
+   (default L, M and S).
 
 Not modelled (documented choices): no cone-type selectivity of the centre (it takes whichever cones are nearest);
 no RF displacement (Watson's RF density is already that of the receptive fields in the visual field); the centre
