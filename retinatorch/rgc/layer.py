@@ -52,6 +52,7 @@ import torch
 from torch import nn
 
 from .. import _checks
+from .._cache import DerivedCache, DerivedStateMixin
 from ..mosaic.csr_ops import csr_matmul
 from .mosaic import MidgetRGCMosaic
 
@@ -103,7 +104,7 @@ def temporal_impulse_response(dt_s: float, params: MidgetRGCLayerDefaults | None
     return ((lobe(p.tau1_s) - p.filter_beta * lobe(p.tau2_s)) * dt).to(dtype)
 
 
-class MidgetRGCLayer(nn.Module):
+class MidgetRGCLayer(DerivedStateMixin, nn.Module):
     """ON and OFF midget RGC responses from cone signals (module docstring).
 
     Args:
@@ -185,6 +186,14 @@ class MidgetRGCLayer(nn.Module):
                 self.register_buffer(attr, t)
         self.register_buffer("polarity", mrgc_mosaic.polarity.to(torch.float64))
         self.register_buffer("surround_to_center_ratio", mrgc_mosaic.surround_to_center_ratio.clone())
+        # the weights cast to the input's dtype, kept until they change (not kept for learnable ones in grad mode)
+        self._derived = DerivedCache()
+
+    def _values(self, name: str, dtype) -> torch.Tensor:
+        t = getattr(self, name)
+        if t.dtype == dtype:
+            return t
+        return self._derived.get(name, (t,), lambda: t.to(dtype), key=dtype)
 
     def extra_repr(self) -> str:
         return (
@@ -195,12 +204,15 @@ class MidgetRGCLayer(nn.Module):
     def linear_response(self, x: torch.Tensor) -> torch.Tensor:
         """``(R, N)`` -> ``(R, M)``: :math:`\\pi(Cx - PHx)` (module docstring), in ``x``'s dtype."""
         xt = x.transpose(0, 1)  # (N, R)
-        center = csr_matmul(self.center_crow, self.center_col, self.center_weights_values.to(x.dtype), xt, self.n_cells)
-        nodes = csr_matmul(self.node_crow, self.node_col, self.node_values.to(x.dtype), xt, self.n_nodes)
-        surround = csr_matmul(
-            self.pool_crow, self.pool_col, self.surround_weights_values.to(x.dtype), nodes, self.n_cells
+        dt = x.dtype
+        center = csr_matmul(
+            self.center_crow, self.center_col, self._values("center_weights_values", dt), xt, self.n_cells
         )
-        return (self.polarity.to(x.dtype)[:, None] * (center - surround)).transpose(0, 1)
+        nodes = csr_matmul(self.node_crow, self.node_col, self._values("node_values", dt), xt, self.n_nodes)
+        surround = csr_matmul(
+            self.pool_crow, self.pool_col, self._values("surround_weights_values", dt), nodes, self.n_cells
+        )
+        return (self._values("polarity", dt)[:, None] * (center - surround)).transpose(0, 1)
 
     def forward(self, x: torch.Tensor, *, dt_s: float | None = None, generator=None) -> torch.Tensor:
         """Responses ``(B, M)`` of ``(B, N)`` signals, or ``(B, T, M)`` of ``(B, T, N)`` (``dt_s``, seconds, for the

@@ -97,6 +97,18 @@ class TestLinear:
         x = torch.rand(1, cones.n_cones, dtype=torch.float64)
         torch.testing.assert_close(a(x), b(x))
 
+    def test_in_place_edit_reaches_float32_inputs(self):
+        # the float32 weights are kept between calls: an in-place edit of the float64 buffer must rebuild them
+        cones, m = built()
+        layer = MidgetRGCLayer(m)
+        x = torch.rand(2, cones.n_cones, generator=torch.Generator().manual_seed(4))
+        before = layer(x)
+        with torch.no_grad():
+            layer.surround_weights_values.zero_()
+        center_only = m.polarity.double() * (x.double() @ m.center_weights.to_dense().T)
+        torch.testing.assert_close(layer(x).double(), center_only, rtol=1e-5, atol=1e-6)
+        assert not torch.allclose(before.double(), center_only, rtol=1e-3, atol=1e-3)
+
 
 class TestStf:
     def test_band_pass(self):
