@@ -159,7 +159,7 @@ def _cluster(pos: np.ndarray, p: np.ndarray, order: np.ndarray, offset: float, i
     centers = pos[seeds]
     label = None
     for it in range(iterations + 1):
-        _, label = cKDTree(centers).query(pos)
+        _, label = cKDTree(centers).query(pos, workers=-1)
         k = centers.shape[0]
         counts = np.bincount(label, minlength=k)
         used = counts > 0
@@ -404,7 +404,7 @@ class MidgetRGCMosaic:
             cols.append(pairs["j"][ok])
             dists.append(pairs["v"][ok])
         row_p, col_p, dist = (np.concatenate(a) for a in (rows, cols, dists))
-        lonely = np.setdiff1d(np.arange(m), row_p)  # a surround reaching no node centre (a tiny mosaic): its nearest
+        lonely = np.nonzero(np.bincount(row_p, minlength=m) == 0)[0]  # reaching no node (tiny mosaics): the nearest
         if lonely.size:
             d_near, j_near = node_tree.query(cell_pos[lonely])
             row_p = np.concatenate([row_p, lonely])
