@@ -12,8 +12,9 @@ two sparse products (CSR; :func:`retinatorch.mosaic.csr_matmul` semantics: diffe
 learnable, in the weights). Optionally, in this order:
 
 * ``input_contrast``: the cones' signals are first taken as contrasts about each sample's (frame's) mean over the
-  cones, :math:`x_j \to x_j/\bar{x} - 1`, so that a uniform field gives 0 and the rectifier sees increments and
-  decrements symmetrically;
+  cones of their type, :math:`x_j \to x_j/\bar{x}_{c(j)} - 1` (L, M and S separately, from the mosaic's
+  ``cone_types``; all cones together where it has none), so that a uniform field gives 0 whatever the types'
+  sensitivities, and the rectifier sees increments and decrements symmetrically;
 * ``temporal_filter`` (videos ``(B, T, N)`` only, ``dt_s`` required): a causal convolution over time with the
   difference of two gamma-shaped lobes (the form Chichilnisky & Kalmar 2002 fitted to primate RGC impulse responses),
 
@@ -111,7 +112,7 @@ class MidgetRGCLayer(DerivedStateMixin, nn.Module):
         mrgc_mosaic: a :class:`~retinatorch.rgc.MidgetRGCMosaic`.
         params: a :class:`MidgetRGCLayerDefaults` (None: the defaults); the keyword arguments below override it.
         nonlinearity: None (linear), ``"relu"`` or ``"softplus"``.
-        input_contrast: take the inputs as contrasts about each sample's mean over the cones.
+        input_contrast: take the inputs as contrasts about each sample's mean over the cones of their type.
         temporal_filter: filter videos over time (``forward(x, dt_s=...)``).
         noise_sd: additive Gaussian noise, standard deviation in response units (0: none).
         learnable: names among ``("center_weights", "surround_weights")`` to make ``nn.Parameter`` s.
@@ -186,6 +187,10 @@ class MidgetRGCLayer(DerivedStateMixin, nn.Module):
                 self.register_buffer(attr, t)
         self.register_buffer("polarity", mrgc_mosaic.polarity.to(torch.float64))
         self.register_buffer("surround_to_center_ratio", mrgc_mosaic.surround_to_center_ratio.clone())
+        types = mrgc_mosaic.cone_types
+        self.register_buffer(
+            "cone_types", torch.zeros(self.n_cones, dtype=torch.int64) if types is None else types.to(torch.int64)
+        )
         # the weights cast to the input's dtype, kept until they change (not kept for learnable ones in grad mode)
         self._derived = DerivedCache()
 
@@ -227,10 +232,14 @@ class MidgetRGCLayer(DerivedStateMixin, nn.Module):
         lead = x.shape[:-1]
         flat = x.reshape(-1, self.n_cones)
         if self.input_contrast:
-            mean = flat.mean(1, keepdim=True)
-            if _checks.input_checks_enabled() and bool((mean == 0).any()):
-                raise ValueError("input_contrast needs a non-zero mean over the cones in every sample; got a zero mean")
-            flat = flat / mean - 1.0
+            onehot = nn.functional.one_hot(self.cone_types, 3).to(flat.dtype)  # (N, 3)
+            means = (flat @ onehot) / onehot.sum(0).clamp(min=1)  # (R, 3): each type's mean per sample
+            ref = means[:, self.cone_types]
+            if _checks.input_checks_enabled() and bool((ref == 0).any()):
+                raise ValueError(
+                    "input_contrast needs a non-zero mean over each cone type's cones in every sample; got a zero mean"
+                )
+            flat = flat / ref - 1.0
         g = self.linear_response(flat).reshape(*lead, self.n_cells)
         if self.temporal_filter and x.ndim == 3:
             if dt_s is None:

@@ -202,6 +202,7 @@ class MidgetRGCMosaic:
         surround_radius_deg: ``(M,)`` each surround's characteristic radius, degrees (Croner & Kaplan 1995).
         surround_to_center_ratio: ``(M,)`` each surround's integrated sensitivity relative to its centre's.
         n_cones: N, the cone mosaic's size.
+        cone_types: ``(N,)`` int64, the cone mosaic's types (0 L, 1 M, 2 S), or None (unknown).
         eye, seed, cone_mosaic_center_deg, cone_mosaic_size_deg, surround_cone_types: how it was made.
     """
 
@@ -219,6 +220,7 @@ class MidgetRGCMosaic:
     cone_mosaic_center_deg: tuple = (0.0, 0.0)
     cone_mosaic_size_deg: tuple = (1.0, 1.0)
     surround_cone_types: tuple = (0, 1, 2)
+    cone_types: torch.Tensor | None = None
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -228,6 +230,8 @@ class MidgetRGCMosaic:
         for name in ("polarity", "surround_radius_deg", "surround_to_center_ratio"):
             if tuple(getattr(self, name).shape) != (m,):
                 raise ValueError(f"{name} must have shape ({m},), got {tuple(getattr(self, name).shape)}")
+        if self.cone_types is not None and tuple(self.cone_types.shape) != (self.n_cones,):
+            raise ValueError(f"cone_types must have shape ({self.n_cones},), got {tuple(self.cone_types.shape)}")
         if m and not bool(((self.polarity == ON_CENTER) | (self.polarity == OFF_CENTER)).all()):
             raise ValueError("polarity must hold ON_CENTER (+1) or OFF_CENTER (-1)")
         p = self.surround_node_positions_deg.shape[0]
@@ -435,6 +439,7 @@ class MidgetRGCMosaic:
             cone_mosaic_center_deg=tuple(float(v) for v in cone_mosaic.center_deg),
             cone_mosaic_size_deg=tuple(float(v) for v in cone_mosaic.size_deg),
             surround_cone_types=types,
+            cone_types=cone_mosaic.cone_types.detach().cpu().to(torch.int64).clone(),
         )
 
     # ------------------------------------------------------------------ I/O
@@ -458,6 +463,8 @@ class MidgetRGCMosaic:
         if not str(path).endswith(".npz"):
             path = Path(str(path) + ".npz")
         arrays = {k: getattr(self, k).numpy() for k in self._DENSE}
+        if self.cone_types is not None:
+            arrays["cone_types"] = self.cone_types.numpy()
         for k in self._SPARSE:
             t = getattr(self, k)
             arrays[f"{k}_crow"] = t.crow_indices().numpy()
@@ -505,6 +512,7 @@ class MidgetRGCMosaic:
                 cone_mosaic_center_deg=tuple(meta["cone_mosaic_center_deg"]),
                 cone_mosaic_size_deg=tuple(meta["cone_mosaic_size_deg"]),
                 surround_cone_types=tuple(meta["surround_cone_types"]),
+                cone_types=torch.as_tensor(z["cone_types"]) if "cone_types" in z.files else None,
                 extra=json.loads(str(z["extra_json"])),
             )
 

@@ -156,10 +156,13 @@ class TestOptions:
         x = 100 + torch.rand(2, cones.n_cones, dtype=torch.float64)
         y = layer(x)
         assert float(y.min()) >= 0
-        linear = MidgetRGCLayer(m)(x / x.mean(1, keepdim=True) - 1)
+        ref = torch.stack([x[:, cones.cone_types == k].mean(1) for k in range(3)], 1)[:, cones.cone_types]
+        linear = MidgetRGCLayer(m)(x / ref - 1)  # contrast about each type's mean
         torch.testing.assert_close(y, torch.relu(linear))
-        # a uniform field is no contrast: no response
-        assert float(layer(torch.full((1, cones.n_cones), 7.0, dtype=torch.float64)).abs().max()) < 1e-12
+        # a uniform field is no contrast, whatever each type's level (the types' sensitivities): no response
+        level = torch.tensor([7.0, 5.0, 0.5], dtype=torch.float64)[cones.cone_types][None]
+        assert float(layer(level).abs().max()) < 1e-12
+        assert float(MidgetRGCLayer(m)(level).abs().max()) > 0.1  # raw excitations mix the types
 
     def test_noise_seeded(self):
         cones, m = built()

@@ -139,6 +139,7 @@ class TestMosaicIO:
         for name in ("center_weights", "surround_pool_weights", "surround_node_weights"):
             assert torch.equal(getattr(back, name).to_dense(), getattr(m, name).to_dense())
         assert (back.n_cones, back.eye, back.seed) == (m.n_cones, m.eye, m.seed)
+        assert torch.equal(back.cone_types, m.cone_types)
 
     def test_load_rejects_other_files(self, tmp_path):
         np.savez(tmp_path / "x.npz", a=np.zeros(2))
