@@ -52,3 +52,36 @@ class TestFrontEndRgc:
         other = rt.MidgetRGCLayer(rt.MidgetRGCMosaic.generate(rt.ConeMosaic.generate(size_deg=0.1)))
         with pytest.raises(ValueError, match="the rgc layer pools"):
             without_rgc(fe, rgc=other)
+
+
+@pytest.mark.slow
+def test_stf_through_the_front_end_is_band_pass():
+    # issue #28 §5: gratings through the display, the optics (Thibos mean eye, 3 mm), the cones and the mRGCs at 5 deg;
+    # the amplitude of the ON cell at the centre (cone contrasts about the mean field, four phases: the Fourier
+    # component of a drifting grating). Band-pass: the surround halves the response at 0.25 c/deg (C&K's integrated
+    # ratio ~0.5), the centre and the optics cut it at high frequencies. benchmarks/mrgc.py measures 0.58 and fits Rc
+    n, width, ecc, contrast = 120, 2.0, 5.0, 0.2
+    fe = rt.FrontEnd.human(
+        image_size=n,
+        field_of_view_deg=width,
+        mosaic_center_deg=(ecc, 0.0),
+        rgc="midget",
+        **{"wavelengths_nm": rt.wavelengths_nm(400, 700, 20)},
+    )
+    cones_only = without_rgc(fe)
+    m = fe.rgc.mosaic
+    on = torch.nonzero(m.polarity == rt.rgc.ON_CENTER).flatten()
+    cell = int(on[(m.positions_deg[on] - torch.tensor([ecc, 0.0], dtype=torch.float64)).norm(dim=1).argmin()])
+    x = ecc + (torch.arange(n, dtype=torch.float64) - (n - 1) / 2) * (width / n)
+    freqs = [0.25, 1.0, 2.0, 4.0, 24.0]
+    with torch.no_grad():
+        background = cones_only(torch.full((1, 3, n, n), 0.5)).double()
+        amp = []
+        for f in freqs:
+            phase = torch.tensor([0.0, 0.5, 1.0, 1.5], dtype=torch.float64)[:, None] * torch.pi
+            g = 0.5 * (1 + contrast * torch.cos(2 * torch.pi * f * x[None] + phase))
+            r = fe.rgc(cones_only(g[:, None, None, :].expand(4, 3, n, n).float()).double() / background - 1)[:, cell]
+            amp.append(float(torch.hypot(r[0] - r[2], r[1] - r[3]) / 2 / contrast))
+    peak = max(amp[1:4])
+    assert amp[0] < 0.8 * peak
+    assert amp[-1] < 0.5 * peak
