@@ -84,6 +84,20 @@ from .shift_invariance import ZoneSpacingChoice, auto_zone_spacing, shift_invari
 from .accuracy import ExcitationErrors, excitation_errors
 from . import augmentation
 
+# The computational observer: d', 2AFC, thresholds, contrast sensitivity (#29)
+from . import psychophysics
+from .psychophysics import (
+    GaussianNoise,
+    GratingStimulus,
+    PhotocurrentResponses,
+    PoissonNoise,
+    ResponseModel,
+    csf,
+    dprime,
+    percent_correct_2afc,
+    threshold,
+)
+
 __all__ = [
     "__version__",
     # input checks
@@ -175,4 +189,15 @@ __all__ = [
     "excitation_errors",
     "ExcitationErrors",
     "augmentation",
+    # the computational observer
+    "psychophysics",
+    "GaussianNoise",
+    "GratingStimulus",
+    "PhotocurrentResponses",
+    "PoissonNoise",
+    "ResponseModel",
+    "csf",
+    "dprime",
+    "percent_correct_2afc",
+    "threshold",
 ]

@@ -1,0 +1,309 @@
+"""The computational observer (rt.psychophysics, issue #29): d', 2AFC Monte Carlo, thresholds, CSFs."""
+
+import math
+
+import pytest
+import torch
+
+import retinatorch as rt
+from retinatorch import psychophysics as ps
+
+#: few wavelengths and small images keep each front end cheap (the observer does not depend on the grid)
+WL = rt.wavelengths_nm(400, 700, 50)
+
+
+def make_fe(pupil_diameter_mm=3.0, image_size=32):
+    return rt.FrontEnd.human(
+        image_size=image_size,
+        field_of_view_deg=0.5,
+        wavelengths_nm=WL,
+        mean_luminance_cd_m2=40.0,
+        integration_time_s=0.1,
+        eccentricity_varying=False,
+        pupil_diameter_mm=pupil_diameter_mm,
+    )
+
+
+@pytest.fixture(scope="module")
+def fe():
+    return make_fe()
+
+
+def gen(seed):
+    return torch.Generator().manual_seed(seed)
+
+
+class TestDprime:
+    def test_equals_analytic_forms(self, fe):
+        # independent: the means from fe.mean_excitations and the three published formulas written out here
+        a = ps.grating(fe, 8.0, 0.0)
+        b = ps.grating(fe, 8.0, 0.02)
+        mu_a, mu_b = fe.mean_excitations(a)[0], fe.mean_excitations(b)[0]
+        gauss = torch.sqrt(((mu_b - mu_a) ** 2 / ((mu_a + mu_b) / 2)).sum())
+        lr = torch.log(mu_b / mu_a)
+        geisler = ((mu_b - mu_a) * lr).sum() / torch.sqrt(0.5 * ((mu_a + mu_b) * lr**2).sum())
+        jdiv = torch.sqrt(((mu_b - mu_a) * lr).sum())
+        for form, ref in (("gaussian-limit", gauss), ("likelihood-ratio", geisler), ("j-divergence", jdiv)):
+            torch.testing.assert_close(ps.dprime(fe, a, b, form=form)[0], ref, rtol=1e-12, atol=0)
+        # at a 2% contrast the forms agree to second order (module docstring): J exceeds by ~δ²/3 relative
+        assert abs(float(geisler / gauss) - 1) < 1e-6 and abs(float(jdiv / gauss) - 1) < 1e-3
+
+    def test_batched_equals_per_pair_and_broadcast(self, fe):
+        a = ps.grating(fe, [4.0, 16.0], [0.0, 0.0])
+        b = ps.grating(fe, [4.0, 16.0], [0.01, 0.03])
+        d = ps.dprime(fe, a, b)
+        for i in range(2):
+            torch.testing.assert_close(d[i : i + 1], ps.dprime(fe, a[i : i + 1], b[i : i + 1]), rtol=1e-12, atol=0)
+        torch.testing.assert_close(ps.dprime(fe, a[:1], b), d, rtol=1e-12, atol=0)  # a uniform null broadcasts
+
+    def test_gradcheck_float64(self, fe):
+        # d' as a function of the stimulus (a grey field plus four coefficients of fixed random images) and of the
+        # grating contrast; float64 finite differences against autograd
+        basis = 0.02 * torch.randn(4, 3, 32, 32, dtype=torch.float64, generator=gen(0))
+        grey = torch.full((1, 3, 32, 32), 0.5, dtype=torch.float64)
+
+        def f(coef):
+            return ps.dprime(fe, grey, grey + (coef[:, None, None, None] * basis).sum(0, keepdim=True))
+
+        coef = torch.tensor([0.3, -0.2, 0.5, 0.1], dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(f, (coef,), eps=1e-6, atol=1e-7, rtol=1e-5)
+        c = torch.tensor([0.01, 0.03], dtype=torch.float64, requires_grad=True)
+        null = ps.grating(fe, 8.0, 0.0)
+        assert torch.autograd.gradcheck(lambda c: ps.dprime(fe, null, ps.grating(fe, 8.0, c)), (c,), eps=1e-7)
+
+    def test_differentiable_in_learnable_parameters(self):
+        # the observer's macular density as a parameter: d' has a finite, nonzero gradient equal to finite differences
+        fe = rt.FrontEnd.human(
+            image_size=16,
+            field_of_view_deg=0.25,
+            wavelengths_nm=WL,
+            eccentricity_varying=False,
+            observer=rt.Observer(learnable=("macular_peak_density",)),
+        )
+        p = fe.sampler.macular_peak_density
+        a, b = ps.grating(fe, 8.0, 0.0), ps.grating(fe, 8.0, 0.05)
+        d = ps.dprime(fe, a, b)[0]
+        (g,) = torch.autograd.grad(d, p)
+        h = 1e-4
+        with torch.no_grad():
+            p += h
+            up = ps.dprime(fe, a, b)[0]
+            p -= 2 * h
+            down = ps.dprime(fe, a, b)[0]
+            p += h
+        fd = (up - down) / (2 * h)
+        assert float(g.abs().sum()) > 0
+        torch.testing.assert_close(g.sum().to(fd.dtype), fd, rtol=1e-4, atol=0)  # central differences, O(h²)
+
+    def test_gaussian_noise_response_model(self, fe):
+        # a ResponseModel with fixed sigma (ISETBio's nreNoisyInstancesGaussian): d' = |Δμ| / σ exactly
+        model = ps.ResponseModel(fe.mean_excitations, ps.GaussianNoise(sigma=5.0), front_end=fe)
+        a, b = ps.grating(fe, 8.0, 0.0), ps.grating(fe, 8.0, 0.02)
+        ref = (fe.mean_excitations(b) - fe.mean_excitations(a)).norm() / 5.0
+        torch.testing.assert_close(ps.dprime(model, a, b)[0], ref, rtol=1e-12, atol=0)
+        # the front end's Gaussian surrogate (variance = mean) has the Poisson Gaussian-limit d'
+        torch.testing.assert_close(ps.dprime(fe, a, b, noise="gaussian"), ps.dprime(fe, a, b), rtol=1e-12, atol=0)
+
+
+class TestTwoAFC:
+    def test_ideal_at_dprime_one(self, fe):
+        # d' = 1 -> Phi(1/sqrt 2) = 76.02% (Gaussian decision variables: ~470 R* per cone here, so the Poisson
+        # likelihood ratio is Gaussian to well below the Monte Carlo error); 6000 trials: binomial SE 0.55%, 3 SE
+        t = ps.threshold(fe, lambda c: ps.grating(fe, 8.0, c.expand(1)))
+        assert bool(t.found.all())
+        a, b = ps.grating(fe, 8.0, 0.0), ps.grating(fe, 8.0, t.value)
+        r = ps.percent_correct_2afc(fe, a, b, trials=6000, generator=gen(1))
+        expected = 100 * 0.5 * math.erfc(-1 / 2)
+        assert abs(expected - 76.025) < 1e-3
+        se = 100 * math.sqrt(0.76 * 0.24 / 6000)
+        assert abs(r.percent_correct - expected) < 3 * se
+        assert "ideal" in r.observer and "Poisson" in r.noise and "2AFC" in r.task
+
+    def test_ideal_above_learned(self, fe):
+        # at d' = 1.5 (84.5% ideal): the template and learned observers, trained on 200 draws per stimulus against
+        # 2273 responses, fall below the ideal; each difference over 3 binomial SEs of 3000 trials (0.66% each)
+        c = ps.threshold(fe, lambda c: ps.grating(fe, 8.0, c.expand(1)), criterion_dprime=1.5).value
+        a, b = ps.grating(fe, 8.0, 0.0), ps.grating(fe, 8.0, c)
+        kw = dict(trials=3000, generator=gen(2), train_trials=200)
+        ideal = ps.percent_correct_2afc(fe, a, b, **kw).percent_correct
+        for obs in ("learned-template", "svm"):
+            r = ps.percent_correct_2afc(fe, a, b, observer=obs, **kw)
+            assert ideal - r.percent_correct > 3 * math.hypot(r.standard_error, 0.66), (obs, ideal, r)
+            assert r.percent_correct > 50 + 3 * r.standard_error  # and above chance
+        # the template of the known means is near-ideal here (Poisson variances vary little across cones)
+        tmpl = ps.percent_correct_2afc(fe, a, b, observer="template", **kw).percent_correct
+        assert tmpl <= ideal + 2.5 and tmpl > ideal - 3
+
+
+class TestThreshold:
+    def test_newton_equals_bisection_and_batched(self, fe):
+        f = torch.tensor([2.0, 8.0, 24.0], dtype=torch.float64)
+
+        def make(c):
+            return ps.grating(fe, f, c)
+
+        newton = ps.threshold(fe, make, n_stimuli=3)
+        bis = ps.threshold(fe, make, n_stimuli=3, method="bisection")
+        assert bool(newton.found.all()) and bool(bis.found.all())
+        torch.testing.assert_close(newton.dprime, torch.ones(3, dtype=torch.float64), rtol=1e-4, atol=0)
+        # both meet d' within rtol 1e-4; d' is ~linear in c, so the contrasts agree to ~1e-4
+        torch.testing.assert_close(newton.value, bis.value, rtol=3e-4, atol=0)
+        assert newton.iterations < bis.iterations
+        one = ps.threshold(fe, lambda c: ps.grating(fe, f[1:2], c))
+        torch.testing.assert_close(one.value, newton.value[1:2], rtol=3e-4, atol=0)
+
+    def test_scales_as_inverse_sqrt_time_and_luminance(self, fe):
+        # Poisson: d'^2 = sum c^2 p^2 mu0 / (1 + O(c^2)) with mu0 ∝ t L, so the threshold ∝ (t L)^-1/2: 4x the time or
+        # the luminance halves it (to O(c^2) ~ 1e-5 at these thresholds, and the search's rtol 1e-6)
+        freqs = [4.0, 16.0]
+        base = ps.csf(fe, freqs, rtol=1e-6).threshold_contrast
+        s = fe.sampler
+        t0 = s.integration_time_s
+        try:
+            s.integration_time_s = 4 * t0
+            longer = ps.csf(fe, freqs, rtol=1e-6).threshold_contrast
+        finally:
+            s.integration_time_s = t0
+        lum0 = fe.display.mean_luminance_cd_m2
+        try:
+            fe.display.mean_luminance_cd_m2 = 4 * lum0
+            brighter = ps.csf(fe, freqs, rtol=1e-6).threshold_contrast
+        finally:
+            fe.display.mean_luminance_cd_m2 = lum0
+        torch.testing.assert_close(longer / base, torch.full_like(base, 0.5), rtol=1e-4, atol=0)
+        torch.testing.assert_close(brighter / base, torch.full_like(base, 0.5), rtol=1e-4, atol=0)
+
+    def test_criterion_percent_correct(self, fe):
+        # ISETBioCSFGenerator's 81.606% correct is d' = sqrt(2) Phi^-1(0.81606) = 1.2734
+        t = ps.threshold(fe, lambda c: ps.grating(fe, 8.0, c.expand(1)), criterion_percent_correct=81.606)
+        assert abs(t.criterion_dprime - 1.2734) < 1e-4
+        torch.testing.assert_close(t.dprime, torch.full_like(t.dprime, t.criterion_dprime), rtol=1e-4, atol=0)
+
+    def test_unreachable_is_inf(self, fe):
+        # a contrast ceiling of 1e-5 cannot reach d' = 1: threshold inf, sensitivity 0, found False
+        c = ps.csf(fe, [8.0], stimulus=ps.GratingStimulus(max_contrast=1e-4), criterion_dprime=50.0)
+        assert math.isinf(float(c.threshold_contrast[0])) and float(c.sensitivity[0]) == 0.0
+
+
+class TestCSF:
+    def test_falls_with_mtf_and_rises_with_pupil(self):
+        # the ideal observer's sensitivity to a full-field grating is proportional to the optics' MTF at f times the
+        # square root of the retinal illuminance; so between a 4 mm and a 2 mm pupil its ratio is
+        # sqrt(F4 / F2) * MTF4(f) / MTF2(f) (F the irradiance factors), the MTF polychromatic, weighted by a cone type's
+        # absorptions of the grey background (the apertures, the same mosaic, cancel). L and M cones carry almost all of
+        # d'; the measured ratio must lie between the two types' predictions (3% for their mix and the grid)
+        freqs = [2.0, 16.0, 30.0]
+        fes = {p: make_fe(p) for p in (2.0, 4.0)}
+        sens = {p: ps.csf(fe, freqs).sensitivity for p, fe in fes.items()}
+        for p in fes:
+            assert bool((sens[p].diff() < 0).all())  # falls at high frequencies
+        assert bool((sens[4.0] > sens[2.0]).all())  # rises with the pupil
+        for i, f in enumerate(freqs):
+            m = {p: _mtf_per_type(fe, f) for p, fe in fes.items()}
+            scale = math.sqrt(fes[4.0].optics.irradiance_factor() / fes[2.0].optics.irradiance_factor())
+            pred = [scale * m[4.0][c] / m[2.0][c] for c in (0, 1)]
+            got = float(sens[4.0][i] / sens[2.0][i])
+            assert min(pred) * 0.97 < got < max(pred) * 1.03, (f, got, pred)
+
+    def test_result_fields(self, fe):
+        c = ps.csf(fe, [4.0, 8.0])
+        assert c.frequencies_cpd.tolist() == [4.0, 8.0] and c.stimulus == ps.GratingStimulus()
+        torch.testing.assert_close(c.sensitivity, 1 / c.threshold_contrast)
+        assert c.criterion_dprime == 1.0 and "2AFC" in c.task and c.noise == "Poisson" and "ideal" in c.observer
+
+
+def _mtf_per_type(fe, f):
+    """|sum_λ w_λ OTF_λ(f)| / sum_λ w_λ along x, w the L, M, S cones' absorptions of the grey background."""
+    psf = fe.optics.psf(torch.float64)
+    k = psf.shape[-1]
+    x = (torch.arange(k, dtype=torch.float64) - k // 2) * fe.optics.pixel_size_deg
+    otf = (psf * torch.exp(-2j * math.pi * f * x)[None, None, :]).sum((-2, -1))
+    grey = fe.display(torch.full((1, 3, 2, 2), 0.5, dtype=torch.float64))[0, :, 0, 0]
+    s = fe.sampler
+    out = []
+    for c in range(3):
+        w = s.quantal_efficiency[s.cone_types == c].mean(0) * fe.optics.lens_transmittance() * grey
+        out.append(float((w * otf).sum().abs() / w.sum()))
+    return out
+
+
+class TestPhotocurrents:
+    def test_dprime_without_additive_noise_equals_excitations(self, fe):
+        # the linear filter loses nothing: without the transduction noise the photocurrents' d' is the excitations'
+        # over the stimulus duration at the background's variance, sum (ΔX T_on)^2 / (X0 T_on) (computed here from
+        # fe.mean_excitations); the circulant model makes it exact up to round-off
+        a, b = ps.grating(fe, 8.0, 0.0), ps.grating(fe, 8.0, 0.02)
+        kw = dict(dt_s=2e-3, window_s=0.3, stimulus_duration_s=0.1)
+        pc = ps.PhotocurrentResponses(fe, a, additive_noise=False, **kw)
+        t = fe.sampler.integration_time_s
+        x0, x1 = fe.mean_excitations(a)[0] / t, fe.mean_excitations(b)[0] / t
+        ref = torch.sqrt((((x1 - x0) * 0.1) ** 2 / (x0 * 0.1)).sum())
+        torch.testing.assert_close(ps.dprime(pc, a, b)[0], ref, rtol=1e-6, atol=0)
+        noisy = ps.PhotocurrentResponses(fe, a, **kw)
+        assert float(ps.dprime(noisy, a, b)[0]) < 0.9 * float(ref)  # the transduction noise costs d'
+        shape = noisy.mean_responses(b).shape
+        assert shape == (1, 150, fe.sampler.n_cones)
+
+    def test_monte_carlo_and_csf(self, fe):
+        # the stationary Gaussian noise's ideal observer at d' = 1 (its own Gaussian law: exact): 76.0%, 3 SE of 2000
+        # trials; a small mosaic and a coarse time grid keep the (trials, T, N) draws small. Its CSF lies below the
+        # excitations' over the same 0.1 s (the transduction noise)
+        small = rt.FrontEnd.human(
+            image_size=12, field_of_view_deg=0.2, wavelengths_nm=WL, eccentricity_varying=False, integration_time_s=0.1
+        )
+        a = ps.grating(small, 8.0, 0.0)
+        pc = ps.PhotocurrentResponses(small, a, dt_s=1e-2, window_s=0.2)
+        t = ps.threshold(pc, lambda c: ps.grating(small, 8.0, c.expand(1)))
+        r = ps.percent_correct_2afc(pc, a, ps.grating(small, 8.0, t.value), trials=2000, generator=gen(3))
+        assert abs(r.percent_correct - 76.02) < 3 * 100 * math.sqrt(0.76 * 0.24 / 2000)
+        c_pc, c_exc = ps.csf(pc, [8.0]), ps.csf(small, [8.0])
+        assert float(c_pc.sensitivity[0]) < float(c_exc.sensitivity[0])
+
+
+class TestStimuli:
+    @pytest.mark.parametrize("name", ["natural", "LCD-Apple"])
+    def test_encode_round_trip(self, name):
+        # the display decodes the encoded intensities back (sRGB exactly; the gamma table's inverse interpolation)
+        disp = rt.DisplayToSpectral(name, wavelengths_nm=WL)
+        lin = torch.rand(2, disp.n_primaries, 5, 5, dtype=torch.float64, generator=gen(4)) * 0.9 + 0.05
+        back = disp.linear_intensities(ps.encode_linear(disp, lin))
+        torch.testing.assert_close(back, lin, rtol=1e-9, atol=1e-12)
+
+    def test_grating_contrast_and_mean(self, fe):
+        # sine phase on the symmetric pixel grid: the mean is the background's; the extremes ±c about it
+        g = fe.display.linear_intensities(ps.grating(fe, 4.0, 0.3))
+        torch.testing.assert_close(g.mean(), torch.tensor(0.5, dtype=torch.float64), rtol=1e-12, atol=0)
+        assert 0.5 * 1.28 < float(g.max()) <= 0.5 * 1.3 + 1e-12
+
+
+class TestBadInput:
+    def test_errors(self, fe):
+        a = ps.grating(fe, 8.0, 0.0)
+        with pytest.raises(ValueError, match="same"):
+            ps.dprime(fe, a, a[..., :16])
+        with pytest.raises(ValueError, match="criterion_dprime"):
+            ps.threshold(fe, lambda c: ps.grating(fe, 8.0, c.expand(1)), criterion_dprime=-1.0)
+        with pytest.raises(ValueError, match="criterion_dprime"):
+            ps.csf(fe, [8.0], criterion_dprime=0.0)
+        with pytest.raises(ValueError, match="cycles per degree"):
+            ps.csf(fe, [4.0, -2.0])
+        with pytest.raises(ValueError, match="cycles per degree"):
+            ps.csf(fe, [0.0])
+        with pytest.raises(ValueError, match="Nyquist"):
+            ps.csf(fe, [100.0])
+        with pytest.raises(ValueError, match="form"):
+            ps.dprime(fe, a, a, form="exact")
+        with pytest.raises(ValueError, match="noise"):
+            ps.dprime(fe, a, a, noise="laplace")
+        with pytest.raises(ValueError, match="observer"):
+            ps.percent_correct_2afc(fe, a, a, trials=10, observer="human")
+        with pytest.raises(ValueError, match="trials"):
+            ps.percent_correct_2afc(fe, a, a, trials=0)
+        with pytest.raises(ValueError, match="gamut"):
+            ps.grating(fe, 8.0, 1.5)
+        with pytest.raises(ValueError, match="low"):
+            ps.threshold(fe, lambda c: ps.grating(fe, 8.0, c.expand(1)), low=0.5, high=0.1)
+        with pytest.raises(TypeError, match="model"):
+            ps.dprime(object(), a, a)
+        with pytest.raises(ValueError, match="percent_correct"):
+            ps.percent_correct_to_dprime_2afc(40.0)
