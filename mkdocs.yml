@@ -15,6 +15,7 @@ nav:
   - Conventions: conventions.md
   - Examples: examples.md
   - Design notes: design.md
+  - Contrast sensitivity (computational observer): psychophysics.md
   - API reference:
       - Spectral core, colorimetry, α-opic quantities, observers and units: reference/spectral.md
       - Scenes and displays: reference/scene.md
@@ -22,6 +23,7 @@ nav:
       - Receptor mosaics (cones, rods, melanopsin): reference/mosaic.md
       - Photocurrent: reference/photocurrent.md
       - Front end: reference/frontend.md
+      - Psychophysics (computational observer): reference/psychophysics.md
       - Augmentation: reference/augmentation.md
       - Batch evaluation: reference/evaluate.md
       - Datasets: reference/datasets.md

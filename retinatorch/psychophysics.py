@@ -100,6 +100,9 @@ __all__ = [
 
 #: The d′ forms under Poisson noise (module docstring).
 POISSON_FORMS = ("gaussian-limit", "likelihood-ratio", "j-divergence")
+#: The relative tolerance (of the largest mean response) within which :func:`threshold` takes the mean responses at the
+#: midpoint of its bracket for the mean of the ends', i.e. the responses for affine in the parameter.
+AFFINE_RTOL = 1e-9
 #: The 2AFC observers of :func:`percent_correct_2afc`.
 OBSERVERS = ("ideal", "template", "learned-template", "svm")
 
@@ -626,8 +629,10 @@ class Threshold(NamedTuple):
         value: ``(K,)`` the parameter at which d′ reaches the criterion (inf where even ``high`` stays below it).
         dprime: ``(K,)`` d′ there.
         found: ``(K,)`` bool, whether the criterion was bracketed and met within the tolerance.
-        iterations: the number of batched evaluations (each one call of the model on K stimuli).
+        iterations: the number of d′ evaluations of the K stimuli (the bracket's two included).
         criterion_dprime: the criterion.
+        model_calls: the number of calls of the model (each on all K stimuli at once, or more).
+        method: the method used (``"auto"`` resolved to ``"affine"`` or ``"newton"``).
     """
 
     value: torch.Tensor
@@ -635,6 +640,8 @@ class Threshold(NamedTuple):
     found: torch.Tensor
     iterations: int
     criterion_dprime: float
+    model_calls: int
+    method: str
 
 
 def _criterion(criterion_dprime, criterion_percent_correct) -> float:
@@ -658,7 +665,7 @@ def threshold(
     reference=None,
     noise="poisson",
     form: str = "gaussian-limit",
-    method: str = "newton",
+    method: str = "auto",
     rtol: float = 1e-4,
     max_iterations: int = 60,
 ) -> Threshold:
@@ -667,14 +674,25 @@ def threshold(
     ``make_stimulus(values)`` takes ``(K,)`` parameter values (e.g. contrasts) and returns ``(K, P, H, W)``
     stimuli, stimulus ``k`` depending on ``values[k]`` only; d′ (:func:`dprime`) must rise with the parameter on
     ``[low, high]``. The search brackets the criterion between ``low`` and ``high`` and then takes safeguarded
-    Newton steps on the differentiable d′ (``method="newton"``: the derivative by autograd, a bisection step
-    wherever Newton would leave the bracket) or bisects (``method="bisection"``; geometric midpoints for positive
-    brackets). Every step evaluates all K stimuli in one call of the model; it stops when every
+    Newton steps on the differentiable d′ (the derivative by autograd, a bisection step wherever Newton would leave
+    the bracket) or bisects (``method="bisection"``; geometric midpoints for positive brackets). It stops when every
     :math:`|d' - d'_\text{crit}| \le` ``rtol`` :math:`\cdot d'_\text{crit}`.
+
+    Every model call takes all K stimuli at once. ``method="newton"`` calls the model (forward and backward) once per
+    step. Where the mean responses are affine in the parameter, one call settles the search: the front end's
+    excitations are affine in the display's linear intensities (every stage is linear), so a grating's are affine in
+    its contrast while its mean luminance stays the background's (:func:`grating` in sine phase), and so are
+    :class:`PhotocurrentResponses`' currents. ``method="affine"`` then evaluates the reference and the stimuli at
+    ``low``, ``high`` and their midpoint in one call, checks that the midpoint's means are the ends' mean (within
+    :data:`AFFINE_RTOL` of the largest), and takes the Newton steps on :math:`\mu(v) = \mu(\text{low}) +
+    \frac{v - \text{low}}{\text{high} - \text{low}} (\mu(\text{high}) - \mu(\text{low}))`, the same d′ to
+    round-off. ``method="auto"`` (default) does that where the check passes and Newton on the model elsewhere (a
+    ValueError for ``"affine"``).
 
     Args:
         model: a :class:`~retinatorch.FrontEnd` or a response model.
-        make_stimulus: ``(K,)`` -> ``(K, P, H, W)``, differentiable in the values for ``method="newton"``.
+        make_stimulus: ``(K,)`` -> ``(K, P, H, W)``, differentiable in the values for ``method="newton"`` (the
+            model's mean responses of stimuli from several calls are concatenated into one batch).
         criterion_dprime: the criterion d′ (> 0).
         criterion_percent_correct: instead, a 2AFC percent correct, converted by
             :func:`percent_correct_to_dprime_2afc` (e.g. 81.606, ISETBioCSFGenerator's).
@@ -682,7 +700,7 @@ def threshold(
         low, high: the bracket (``low < high``).
         reference: ``(K or 1, P, H, W)`` the other stimulus (None: ``make_stimulus`` of zeros, the null stimulus).
         noise, form: as :func:`dprime`.
-        method: ``"newton"`` or ``"bisection"``.
+        method: ``"auto"``, ``"affine"``, ``"newton"`` or ``"bisection"``.
         rtol: the relative tolerance on d′.
         max_iterations: the most batched evaluations after the bracket's.
 
@@ -693,7 +711,7 @@ def threshold(
         ValueError: a criterion <= 0, a bad bracket, stimuli of the wrong shape.
     """
     crit = _criterion(criterion_dprime, criterion_percent_correct)
-    _checks.check_choice(method, "method", ("newton", "bisection"))
+    _checks.check_choice(method, "method", ("auto", "affine", "newton", "bisection"))
     if isinstance(n_stimuli, bool) or not isinstance(n_stimuli, int) or n_stimuli < 1:
         raise ValueError(f"n_stimuli must be a positive integer, got {n_stimuli!r}")
     lo_v, hi_v = _checks._real_scalar(low, "low"), _checks._real_scalar(high, "high")
@@ -707,26 +725,52 @@ def threshold(
     if probe.ndim != 4 or probe.shape[0] != k:
         raise ValueError(f"make_stimulus must return (K={k}, P, H, W) stimuli, got {tuple(probe.shape)}")
     dtype = probe.dtype
+    calls = 0
     with torch.no_grad():
         ref = make_stimulus(torch.zeros(k, dtype=dtype)) if reference is None else reference
         ref, _ = _check_stimuli(ref, probe, "reference", "make_stimulus(values)")
-        mu_ref = _broadcast_batch(mean_fn(ref), k)
+        nref = ref.shape[0]
+        if method in ("auto", "affine"):
+            # one call: the reference, the stimuli at low and high, and at their midpoint to test affinity
+            mid_v = (lo_v + hi_v) / 2
+            lows = make_stimulus(torch.full((k,), lo_v, dtype=dtype))
+            mids = make_stimulus(torch.full((k,), mid_v, dtype=dtype))
+            out = mean_fn(torch.cat([ref.to(dtype), lows, probe, mids]))
+            calls += 1
+            mu_ref = _broadcast_batch(out[:nref], k)
+            mu_lo, mu_hi, mu_mid = out[nref : nref + k], out[nref + k : nref + 2 * k], out[nref + 2 * k :]
+            scale = torch.maximum(mu_lo.abs().amax(), mu_hi.abs().amax())
+            affine = bool(((mu_mid - (mu_lo + mu_hi) / 2).abs() <= AFFINE_RTOL * scale).all())
+            if not affine and method == "affine":
+                raise ValueError(
+                    "method='affine' needs mean responses affine in the parameter, but the midpoint's differ from "
+                    "the mean of the ends (e.g. a stimulus whose mean luminance changes with the parameter, which "
+                    "the display's mean-luminance scaling makes non-linear): use method='newton'"
+                )
+            method = "affine" if affine else "newton"
+        else:
+            mu_ref = _broadcast_batch(mean_fn(ref), k)
+            calls += 1
 
     def evaluate(values: torch.Tensor, grad: bool):
-        if not grad:
-            with torch.no_grad():
-                return nm.dprime(mu_ref, mean_fn(make_stimulus(values)), form=form), None
-        v = values.detach().clone().requires_grad_(True)
-        with torch.enable_grad():
-            d = nm.dprime(mu_ref, mean_fn(make_stimulus(v)), form=form)
-            (g,) = torch.autograd.grad(d.sum(), v)
+        nonlocal calls
+        v = values.detach().clone().requires_grad_(grad)
+        with torch.enable_grad() if grad else torch.no_grad():
+            if method == "affine":  # mu(v) = mu(lo) + (v - lo) / (hi - lo) (mu(hi) - mu(lo)), no model call
+                w = ((v - lo_v) / (hi_v - lo_v)).reshape(-1, *([1] * (mu_lo.ndim - 1)))
+                mu = mu_lo + w * (mu_hi - mu_lo)
+            else:
+                mu = mean_fn(make_stimulus(v))
+                calls += 1
+            d = nm.dprime(mu_ref, mu, form=form)
+            g = torch.autograd.grad(d.sum(), v)[0] if grad else None
         return d.detach(), g
 
     lo = torch.full((k,), lo_v, dtype=dtype)
     hi = torch.full((k,), hi_v, dtype=dtype)
     with torch.no_grad():
         d_lo = evaluate(lo, False)[0]
-        d_hi = nm.dprime(mu_ref, mean_fn(probe.detach()), form=form)
+        d_hi = evaluate(hi, False)[0]
     iterations = 2
     if bool((d_lo >= crit).any()):
         bad = torch.nonzero(d_lo >= crit).flatten().tolist()
@@ -743,7 +787,7 @@ def threshold(
     for _ in range(max_iterations):
         if bool(done.all()):
             break
-        d_x, g = evaluate(x, method == "newton")
+        d_x, g = evaluate(x, method in ("newton", "affine"))
         iterations += 1
         d = torch.where(done, d, d_x)
         met = (d_x - crit).abs() <= rtol * crit
@@ -761,7 +805,7 @@ def threshold(
         x = torch.where(done, x, nxt)
     value = torch.where(bracketed, x, torch.full_like(x, math.inf))
     found = bracketed & ((d - crit).abs() <= rtol * crit)
-    return Threshold(value, d, found, iterations, crit)
+    return Threshold(value, d, found, iterations, crit, calls, method)
 
 
 # ------------------------------------------------------------------------------------------------------- gratings
@@ -964,7 +1008,7 @@ def csf(
     criterion_percent_correct: float | None = None,
     noise="poisson",
     form: str = "gaussian-limit",
-    method: str = "newton",
+    method: str = "auto",
     rtol: float = 1e-4,
 ) -> CSF:
     r"""The ideal observer's contrast sensitivity function: grating detection thresholds at each frequency.

@@ -136,21 +136,38 @@ class TestTwoAFC:
 
 
 class TestThreshold:
-    def test_newton_equals_bisection_and_batched(self, fe):
+    def test_methods_agree_and_batched(self, fe):
         f = torch.tensor([2.0, 8.0, 24.0], dtype=torch.float64)
 
         def make(c):
             return ps.grating(fe, f, c)
 
-        newton = ps.threshold(fe, make, n_stimuli=3)
-        bis = ps.threshold(fe, make, n_stimuli=3, method="bisection")
-        assert bool(newton.found.all()) and bool(bis.found.all())
-        torch.testing.assert_close(newton.dprime, torch.ones(3, dtype=torch.float64), rtol=1e-4, atol=0)
-        # both meet d' within rtol 1e-4; d' is ~linear in c, so the contrasts agree to ~1e-4
-        torch.testing.assert_close(newton.value, bis.value, rtol=3e-4, atol=0)
-        assert newton.iterations < bis.iterations
-        one = ps.threshold(fe, lambda c: ps.grating(fe, f[1:2], c))
-        torch.testing.assert_close(one.value, newton.value[1:2], rtol=3e-4, atol=0)
+        runs = {m: ps.threshold(fe, make, n_stimuli=3, method=m) for m in ("newton", "bisection", "affine", "auto")}
+        for m, r in runs.items():
+            assert bool(r.found.all()), m
+            torch.testing.assert_close(r.dprime, torch.ones(3, dtype=torch.float64), rtol=1e-4, atol=0)
+            # each meets d' within rtol 1e-4; d' is ~linear in c, so the contrasts agree to ~1e-4
+            torch.testing.assert_close(r.value, runs["newton"].value, rtol=3e-4, atol=0)
+        assert runs["newton"].model_calls < runs["bisection"].model_calls
+        # a sine-phase grating keeps the background's mean: its excitations are affine in the contrast, one call
+        assert runs["auto"].method == "affine" and runs["auto"].model_calls == 1
+        one = ps.threshold(fe, lambda c: ps.grating(fe, f[1:2], c), method="newton")
+        torch.testing.assert_close(one.value, runs["newton"].value[1:2], rtol=3e-4, atol=0)
+
+    def test_auto_falls_back_where_not_affine(self, fe):
+        # a cosine-phase grating under a Gaussian envelope changes the image's mean, which the display's
+        # mean-luminance scaling divides out: not affine in the contrast; "auto" must then search on the model
+        stim = ps.GratingStimulus(spatial_phase_deg=0.0, envelope="gaussian", envelope_radius_deg=0.1)
+
+        def make(c):
+            return ps.grating(fe, 2.0, c, stimulus=stim)
+
+        auto = ps.threshold(fe, make, criterion_dprime=3.0)
+        newton = ps.threshold(fe, make, criterion_dprime=3.0, method="newton")
+        assert auto.method == "newton"
+        torch.testing.assert_close(auto.value, newton.value, rtol=1e-12, atol=0)
+        with pytest.raises(ValueError, match="affine"):
+            ps.threshold(fe, make, criterion_dprime=3.0, method="affine")
 
     def test_scales_as_inverse_sqrt_time_and_luminance(self, fe):
         # Poisson: d'^2 = sum c^2 p^2 mu0 / (1 + O(c^2)) with mu0 ∝ t L, so the threshold ∝ (t L)^-1/2: 4x the time or
