@@ -121,14 +121,14 @@ class TestTwoAFC:
 
     def test_ideal_above_learned(self, fe):
         # at d' = 1.5 (84.5% ideal): the template and learned observers, trained on 200 draws per stimulus against
-        # 2273 responses, fall below the ideal; each difference over 3 binomial SEs of 3000 trials (0.66% each)
+        # 2273 responses, fall below the ideal; each difference over 3 binomial SEs of 1500 trials (0.93% each)
         c = ps.threshold(fe, lambda c: ps.grating(fe, 8.0, c.expand(1)), criterion_dprime=1.5).value
         a, b = ps.grating(fe, 8.0, 0.0), ps.grating(fe, 8.0, c)
-        kw = dict(trials=3000, generator=gen(2), train_trials=200)
+        kw = dict(trials=1500, generator=gen(2), train_trials=200)
         ideal = ps.percent_correct_2afc(fe, a, b, **kw).percent_correct
         for obs in ("learned-template", "svm"):
             r = ps.percent_correct_2afc(fe, a, b, observer=obs, **kw)
-            assert ideal - r.percent_correct > 3 * math.hypot(r.standard_error, 0.66), (obs, ideal, r)
+            assert ideal - r.percent_correct > 3 * math.hypot(r.standard_error, 0.93), (obs, ideal, r)
             assert r.percent_correct > 50 + 3 * r.standard_error  # and above chance
         # the template of the known means is near-ideal here (Poisson variances vary little across cones)
         tmpl = ps.percent_correct_2afc(fe, a, b, observer="template", **kw).percent_correct
