@@ -595,7 +595,8 @@ def percent_correct_2afc(
                     k = min(int(svm.pca_components), *z.shape)
                     proj = torch.linalg.svd(z - z.mean(0), full_matrices=False).Vh[:k].T  # (d, k)
                     z = z @ proj
-                y = torch.cat([-torch.ones(n_train, dtype=z.dtype), torch.ones(n_train, dtype=z.dtype)])
+                y = torch.ones(2 * n_train, dtype=z.dtype, device=z.device)
+                y[:n_train] = -1
                 w, bias = _fit_linear_svm(z, y, svm)
 
                 def decide(x):
@@ -724,18 +725,18 @@ def threshold(
     _checks.check_tensor(probe, "make_stimulus(values)")
     if probe.ndim != 4 or probe.shape[0] != k:
         raise ValueError(f"make_stimulus must return (K={k}, P, H, W) stimuli, got {tuple(probe.shape)}")
-    dtype = probe.dtype
+    dtype, dev = probe.dtype, probe.device
     calls = 0
     with torch.no_grad():
-        ref = make_stimulus(torch.zeros(k, dtype=dtype)) if reference is None else reference
+        ref = make_stimulus(torch.zeros(k, dtype=dtype, device=dev)) if reference is None else reference
         ref, _ = _check_stimuli(ref, probe, "reference", "make_stimulus(values)")
         nref = ref.shape[0]
         if method in ("auto", "affine"):
             # one call: the reference, the stimuli at low and high, and at their midpoint to test affinity
             mid_v = (lo_v + hi_v) / 2
-            lows = make_stimulus(torch.full((k,), lo_v, dtype=dtype))
-            mids = make_stimulus(torch.full((k,), mid_v, dtype=dtype))
-            out = mean_fn(torch.cat([ref.to(dtype), lows, probe, mids]))
+            lows = make_stimulus(torch.full((k,), lo_v, dtype=dtype, device=dev))
+            mids = make_stimulus(torch.full((k,), mid_v, dtype=dtype, device=dev))
+            out = mean_fn(torch.cat([ref.to(dtype=dtype, device=dev), lows, probe, mids]))
             calls += 1
             mu_ref = _broadcast_batch(out[:nref], k)
             mu_lo, mu_hi, mu_mid = out[nref : nref + k], out[nref + k : nref + 2 * k], out[nref + 2 * k :]
@@ -766,8 +767,8 @@ def threshold(
             g = torch.autograd.grad(d.sum(), v)[0] if grad else None
         return d.detach(), g
 
-    lo = torch.full((k,), lo_v, dtype=dtype)
-    hi = torch.full((k,), hi_v, dtype=dtype)
+    lo = torch.full((k,), lo_v, dtype=dtype, device=dev)
+    hi = torch.full((k,), hi_v, dtype=dtype, device=dev)
     with torch.no_grad():
         d_lo = evaluate(lo, False)[0]
         d_hi = evaluate(hi, False)[0]
@@ -1157,7 +1158,7 @@ class PhotocurrentResponses:
             raise ValueError(f"background must be one stimulus (1, P, H, W), got {tuple(bg.shape)}")
         t_int = fe.sampler.integration_time_s
         with torch.no_grad():
-            rate = (fe.mean_excitations(bg)[0] / t_int).to(torch.float64)  # (N,) R*/s
+            rate = (fe.mean_excitations(bg)[0] / t_int).to("cpu", torch.float64)  # (N,) R*/s, its tables on the CPU
         if bool((rate <= 0).any()):
             raise ValueError("the background must excite every cone (rates > 0) for the linear photocurrent model")
         # one impulse response per background rate, binned to rate_bin_relative (its error is linear in the step)
@@ -1187,9 +1188,9 @@ class PhotocurrentResponses:
     def mean_responses(self, stimuli: torch.Tensor) -> torch.Tensor:
         t_int = self.front_end.sampler.integration_time_s
         rate = self.front_end.mean_excitations(stimuli) / t_int  # (B, N)
-        dx = rate - self.background_rate.to(rate.dtype)
-        g = self.step_response.to(rate.dtype)
-        return self.steady_current_pa.to(rate.dtype) + dx[:, None, :] * g[None]
+        dx = rate - self.background_rate.to(rate)
+        g = self.step_response.to(rate)
+        return self.steady_current_pa.to(rate) + dx[:, None, :] * g[None]
 
     def noise_model(self, noise) -> NoiseModel:
         """``"poisson"`` (default): photon noise (Gaussian, at the background) plus, with ``additive_noise``, the

@@ -56,6 +56,14 @@ class TestDprime:
             torch.testing.assert_close(d[i : i + 1], ps.dprime(fe, a[i : i + 1], b[i : i + 1]), rtol=1e-12, atol=0)
         torch.testing.assert_close(ps.dprime(fe, a[:1], b), d, rtol=1e-12, atol=0)  # a uniform null broadcasts
 
+    def test_float32_vs_float64(self, fe):
+        # float32 stimuli give float32 d' within float32 round-off of the excitations (~1e-6 relative; the d' of a
+        # 1% grating is a difference of means ~100x smaller than them, so 1e-4)
+        a, b = ps.grating(fe, 8.0, 0.0), ps.grating(fe, 8.0, 0.01)
+        d64, d32 = ps.dprime(fe, a, b), ps.dprime(fe, a.float(), b.float())
+        assert d32.dtype == torch.float32
+        torch.testing.assert_close(d32.double(), d64, rtol=1e-4, atol=0)
+
     def test_gradcheck_float64(self, fe):
         # d' as a function of the stimulus (a grey field plus four coefficients of fixed random images) and of the
         # grating contrast; float64 finite differences against autograd
