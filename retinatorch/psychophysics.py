@@ -25,7 +25,8 @@ three agree to second order in the contrast :math:`\delta`: :math:`J` exceeds th
 the factor :math:`1 + \delta^2/3`, and :math:`d'_\text{LR}` equals the Gaussian limit to fourth order. They part
 at large contrasts (a flash on a dark field) and, for every form, where the counts are few: the Gaussian laws the
 three assume then misstate the discrete likelihood ratio, whose exact 2AFC percent correct
-:func:`percent_correct_2afc` (``observer="ideal"``) measures by Monte Carlo. Where the Gaussian forms hold, an
+:func:`percent_correct_2afc` (``observer="ideal"``) measures by Monte Carlo (one cone at means 1 and 2 R*: exactly
+71.16% correct, against the Gaussian forms' 71.82%; a test). Where the Gaussian forms hold, an
 unbiased 2AFC observer is correct with probability :math:`\Phi(d'/\sqrt2)` (0.760 at d′ = 1;
 :func:`dprime_to_percent_correct_2afc`).
 

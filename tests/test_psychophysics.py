@@ -127,6 +127,24 @@ class TestTwoAFC:
         assert abs(r.percent_correct - expected) < 3 * se
         assert "ideal" in r.observer and "Poisson" in r.noise and "2AFC" in r.task
 
+    def test_exact_poisson_at_few_counts(self):
+        # one cone, means 1 and 2 R*: the ideal observer picks the larger count (ties: a coin), so its exact 2AFC
+        # percent correct is sum_j P_b(j) P_a(< j) + P(tie)/2 = 71.156% (Poisson pmfs summed here), below the
+        # Gaussian forms' Phi(d'/sqrt 2) = 71.815% (Gaussian limit and likelihood ratio alike); 40000 trials: SE 0.23%
+        def pmf(mu, n):
+            return math.exp(-mu) * mu**n / math.factorial(n)
+
+        exact = sum(pmf(2.0, j) * sum(pmf(1.0, i) for i in range(j)) for j in range(60))
+        exact = 100 * (exact + 0.5 * sum(pmf(1.0, i) * pmf(2.0, i) for i in range(60)))
+        assert abs(exact - 71.156) < 1e-3
+        model = ps.ResponseModel(lambda x: x.reshape(x.shape[0], -1), ps.PoissonNoise())
+        a, b = torch.full((1, 1, 1, 1), 1.0, dtype=torch.float64), torch.full((1, 1, 1, 1), 2.0, dtype=torch.float64)
+        for form in ("gaussian-limit", "likelihood-ratio"):
+            gauss = float(ps.dprime_to_percent_correct_2afc(ps.dprime(model, a, b, form=form)))
+            assert abs(gauss - 71.815) < 1e-3
+        r = ps.percent_correct_2afc(model, a, b, trials=40000, generator=gen(7))
+        assert abs(r.percent_correct - exact) < 3 * r.standard_error
+
     def test_ideal_above_learned(self, fe):
         # at d' = 1.5 (84.5% ideal): the template and learned observers, trained on 200 draws per stimulus against
         # 2273 responses, fall below the ideal; each difference over 3 binomial SEs of 1500 trials (0.93% each)
