@@ -1122,6 +1122,8 @@ class PhotocurrentResponses:
     loses nothing); the additive noise lowers it. The circular convolution and the background's variance are this
     model's approximations: a window long against the kernel (~0.3 s to decay to 1%) and small contrasts keep
     them small. Gradients flow through the stimulus's rates; the kernels and noise are the background's (fixed).
+    They are a snapshot of the front end at construction: build the model again after changing the front end (a
+    changed integration time is refused; other changes are not detected).
 
     Args:
         fe: the :class:`~retinatorch.FrontEnd` (its excitations and integration time).
@@ -1173,6 +1175,7 @@ class PhotocurrentResponses:
         kernel = lin.impulse_response(dt, self.n_time)[inverse]  # (N, T) pA per R*/s held one step
         self.steady_current_pa = lin.steady_current[inverse]  # (N,)
         self.background_rate = rate
+        self._integration_time_s = t_int
         s = torch.zeros(self.n_time, dtype=torch.float64)
         s[: self.n_on] = 1.0
         kspec = torch.fft.rfft(kernel, dim=1)  # (N, F)
@@ -1188,6 +1191,11 @@ class PhotocurrentResponses:
 
     def mean_responses(self, stimuli: torch.Tensor) -> torch.Tensor:
         t_int = self.front_end.sampler.integration_time_s
+        if t_int != self._integration_time_s:
+            raise ValueError(
+                f"the front end's integration time changed ({self._integration_time_s} -> {t_int} s) since this "
+                "PhotocurrentResponses was built at its background: build it again"
+            )
         rate = self.front_end.mean_excitations(stimuli) / t_int  # (B, N)
         dx = rate - self.background_rate.to(rate)
         g = self.step_response.to(rate)
