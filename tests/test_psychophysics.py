@@ -112,6 +112,18 @@ class TestDprime:
         # the front end's Gaussian surrogate (variance = mean) has the Poisson Gaussian-limit d'
         torch.testing.assert_close(ps.dprime(fe, a, b, noise="gaussian"), ps.dprime(fe, a, b), rtol=1e-12, atol=0)
 
+    def test_layer_on_the_excitations_plugs_in(self, fe):
+        # a (B, N) -> (B, M) layer on the excitations (here a fixed random linear pooling, standing in for an mRGC
+        # layer) with additive Gaussian noise: d' = |W Δμ| / σ exactly, and the CSF machinery runs on it
+        n = fe.sampler.n_cones
+        w = torch.rand(40, n, dtype=torch.float64, generator=gen(8)) / n
+        model = ps.ResponseModel(lambda x: fe.mean_excitations(x) @ w.T, ps.GaussianNoise(sigma=0.05), front_end=fe)
+        a, b = ps.grating(fe, 4.0, 0.0), ps.grating(fe, 4.0, 0.05)
+        ref = ((fe.mean_excitations(b) - fe.mean_excitations(a)) @ w.T).norm() / 0.05
+        torch.testing.assert_close(ps.dprime(model, a, b)[0], ref, rtol=1e-12, atol=0)
+        c = ps.csf(model, [2.0, 8.0])
+        assert bool(torch.isfinite(c.threshold_contrast).all()) and "Gaussian (sigma 0.05)" == c.noise
+
 
 class TestTwoAFC:
     def test_ideal_at_dprime_one(self, fe):
