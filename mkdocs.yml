@@ -17,6 +17,7 @@ nav:
   - Design notes: design.md
   - Batch evaluation on many processes: distributed.md
   - Midget RGCs: rgc.md
+  - Contrast sensitivity (computational observer): psychophysics.md
   - API reference:
       - Spectral core, colorimetry, α-opic quantities, observers and units: reference/spectral.md
       - Scenes and displays: reference/scene.md
@@ -25,6 +26,7 @@ nav:
       - Photocurrent: reference/photocurrent.md
       - Midget retinal ganglion cells: reference/rgc.md
       - Front end: reference/frontend.md
+      - Psychophysics (computational observer): reference/psychophysics.md
       - Augmentation: reference/augmentation.md
       - Batch evaluation: reference/evaluate.md
       - Datasets: reference/datasets.md
