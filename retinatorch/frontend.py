@@ -87,10 +87,14 @@ class FrontEndDefaults:
     #: the display's white (:class:`QERankChoice`): 0.1 keeps ranks 3, 3 and 2 (L, M, S) over a 4° standard mosaic
     #: at 5 ms, instead of the 6 of ``qe_rank_tolerance=1e-6``
     qe_error_budget_sd: float = 0.1
-    #: the room the retinal image extends beyond each side of the image for eye movements, as a fraction of the
-    #: image's size along that axis, when ``eye_room_deg`` is None: ISETBio pads the optical image by 1/8 of its size
-    #: on each side (``oiPadParams``: padSize = imSize/8, padValue 'mean photons')
+    #: the room the retinal image extends beyond each side of the image for eye movements when ``eye_room_deg`` is
+    #: None: the larger of a fraction of the image's size along that axis (ISETBio pads the optical image by 1/8 of
+    #: its size on each side, ``oiPadParams``: padSize = imSize/8, padValue 'mean photons') and a floor in degrees.
+    #: The floor holds fixational paths of seconds: ISETBio-like paths of 0.2 s reached 10.9 arcmin and of 1 s about
+    #: 0.19 deg (rt.FixationalEyeMovements, 400 paths), beyond the 7.5 arcmin that 1/8 of a 1 deg image allows. Room
+    #: costs nothing until a path uses it (the FFT grid is sized by the largest shift of the call)
     eye_room_fraction: float = 0.125
+    eye_room_min_deg: float = 0.5
 
 
 DEFAULTS = FrontEndDefaults()
@@ -331,7 +335,8 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             :meth:`human` defaults to :attr:`FrontEndDefaults.qe_error_budget_sd`) or 0: the sampler's full rank.
         eye_room_deg: how far beyond each side of the image cones may move with ``eye_positions_deg``, degrees, into
             the image's padding (:meth:`eye_room_px`); None: :attr:`FrontEndDefaults.eye_room_fraction` (1/8, as
-            ISETBio pads the optical image) of the image's size along each axis.
+            ISETBio pads the optical image) of the image's size along each axis, and at least
+            :attr:`FrontEndDefaults.eye_room_min_deg` (0.5°).
         rgc: optional :class:`~retinatorch.rgc.MidgetRGCLayer` over the sampler's cones: :meth:`forward` then returns
             its responses (issue #28).
 
@@ -732,8 +737,8 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         the smallest whose error bound, in Poisson SDs at the mosaic's mean excitation of the display's white,
         stays within it (:attr:`qe_rank_choice`, :class:`QERankChoice`); 0 keeps the sampler's full rank.
         ``tolerance`` and ``qe_error_budget_sd`` add: the optics' relative error and the truncation's photon-noise
-        bound. ``eye_room_deg`` (default: 1/8 of the image per side, as ISETBio pads) is how far cones may move off
-        the image with ``eye_positions_deg`` (:meth:`eye_room_px`), so ISETBio-like fixational paths
+        bound. ``eye_room_deg`` (default: 1/8 of the image per side as ISETBio pads, at least 0.5°) is how far cones
+        may move off the image with ``eye_positions_deg`` (:meth:`eye_room_px`), so ISETBio-like fixational paths
         (:class:`~retinatorch.mosaic.FixationalEyeMovements`) run on the mosaic that fills the image.
         With a photocurrent stage, ``tolerance >= 2e-3`` uses one fixed exponential step per input step, and
         low-contrast videos use the linearised model where its measured error is below ``tolerance``
@@ -773,6 +778,11 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         ``subtract_central_refraction`` (None: ISETBio's per-subject lists) go to the subject's optics
         (:meth:`~retinatorch.optics.FieldOptics.from_polans`).
 
+        ``photocurrent``: None (default: the output is excitations, also for videos), ``"foveal"`` or
+        ``"peripheral"`` (the :class:`~retinatorch.photocurrent.PhotocurrentParams` presets of ISETBio's foveal and
+        peripheral cones), a ``PhotocurrentParams``, or a built :class:`PhotocurrentODE` used as it is; with one,
+        videos ``fe(video, dt_s=...)`` return photocurrents in pA.
+
         ``rgc="midget"`` (issue #28) adds the ON and OFF midget RGCs over the cone mosaic
         (:meth:`~retinatorch.rgc.MidgetRGCMosaic.generate`, same seed) and their
         :class:`~retinatorch.rgc.MidgetRGCLayer` (its defaults): the front end then returns their responses
@@ -799,10 +809,10 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         seed = mosaic_defaults.seed if seed is None else seed
         h, w = _checks.check_size2(image_size, "image_size", minimum=2)
         mosaic_center_deg = _checks.check_point2(mosaic_center_deg, "mosaic_center_deg")
-        if photocurrent is not None and not isinstance(photocurrent, (str, PhotocurrentParams)):
+        if photocurrent is not None and not isinstance(photocurrent, (str, PhotocurrentParams, PhotocurrentODE)):
             raise TypeError(
-                "photocurrent must be None, 'foveal', 'peripheral' or a PhotocurrentParams, got "
-                f"{photocurrent!r} ({type(photocurrent).__name__})"
+                "photocurrent must be None, 'foveal', 'peripheral', a PhotocurrentParams or a PhotocurrentODE, got "
+                f"{type(photocurrent).__name__}"
             )
         if observer is None:
             observer = Observer()
@@ -920,8 +930,8 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             lambda_max_shift_nm=observer.lambda_max_shift_nm,
             learnable=tuple(n for n in observer.learnable if n != "lens_density"),
         )
-        pc = None
-        if photocurrent is not None:
+        pc = photocurrent if isinstance(photocurrent, PhotocurrentODE) else None
+        if photocurrent is not None and pc is None:
             fast = tolerance is not None and tolerance >= PHOTOCURRENT_FIXED_STEP_TOLERANCE
             pc = (
                 PhotocurrentODE(params=photocurrent, max_pde_change=None)
@@ -1469,13 +1479,15 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         There the scene is the image's padding (the optics' ``padding``: its mean in linear intensities, ISETBio's
         'mean photons', or black with ``"zero"``), and the retinal image is the exact blur of the padded scene.
         ``eye_room_deg`` sets it; by default it is :attr:`FrontEndDefaults.eye_room_fraction` (1/8, as ISETBio
-        pads) of the image's size along each axis. A path that moves a cone (with its aperture) further is
-        refused with a clear error.
+        pads) of the image's size along each axis, and at least :attr:`FrontEndDefaults.eye_room_min_deg` (0.5°,
+        room for fixational paths of seconds). A path that moves a cone (with its aperture) further is refused with
+        a clear error.
         """
         if self.eye_room_deg is not None:
             room = self.eye_room_deg / self.optics.pixel_size_deg
             return (room, room)
-        return (DEFAULTS.eye_room_fraction * h, DEFAULTS.eye_room_fraction * w)
+        floor = DEFAULTS.eye_room_min_deg / self.optics.pixel_size_deg
+        return (max(DEFAULTS.eye_room_fraction * h, floor), max(DEFAULTS.eye_room_fraction * w, floor))
 
     def _moving_excitations(self, rgb: torch.Tensor, eye_positions_deg, interpolation: str) -> torch.Tensor:
         """:meth:`mean_excitations` with eye positions ``(B, 2)``: the low-rank path on a grid padded for the

@@ -154,6 +154,17 @@ class TestVideoAndNoise:
         with pytest.raises(ValueError, match="dt_s is required"):
             fe(video)
 
+    def test_human_takes_a_built_photocurrent_stage(self):
+        # issue #31 §7: the module itself, used as it is (FrontEnd takes one too); a preset name gives equal currents
+        stage = rt.PhotocurrentODE(params="foveal")
+        fe = human(image_size=16, field_of_view_deg=0.25, photocurrent=stage)
+        assert fe.photocurrent is stage
+        named = human(image_size=16, field_of_view_deg=0.25, photocurrent="foveal")
+        video = torch.full((1, 5, 3, 16, 16), 0.5, dtype=torch.float64)
+        torch.testing.assert_close(fe(video, dt_s=1e-3), named(video, dt_s=1e-3), rtol=0, atol=0)
+        with pytest.raises(TypeError, match="photocurrent must be None, 'foveal', 'peripheral'.*got int"):
+            human(image_size=16, field_of_view_deg=0.25, photocurrent=3)
+
     def test_video_without_photocurrent_is_per_frame(self, fe):
         video = torch.rand(2, 3, 3, 48, 48, dtype=torch.float64)
         out = fe(video)

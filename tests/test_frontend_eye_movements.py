@@ -183,7 +183,7 @@ def _level_of(display, linear):
 @pytest.mark.parametrize("padding", ["mean", "zero"])
 def test_cones_move_into_the_pad_as_isetbio(padding):
     fe = _filling(padding=padding)
-    m = SIZE // 8  # the default room: 6 px = 0.1 deg on each side
+    m = SIZE // 8  # 6 px = 0.1 deg into the pad on each side (within the default room)
     rgb = _rgb(3, 11)
     e = torch.tensor([[m * PIX, 0.0], [-(m - 1) * PIX, m * PIX], [0.0, -m * PIX]], dtype=torch.float64)
     ours = fe.mean_excitations(rgb, eye_positions_deg=e)
@@ -203,8 +203,12 @@ def test_cones_move_into_the_pad_as_isetbio(padding):
 
 
 def test_the_natural_call_takes_isetbio_fixational_paths():
+    # seed 10's 1 s paths reach 0.30 deg, the most of seeds 0-11 (1/8 of this 0.5 deg image would be 0.06 deg)
     fe = rt.FrontEnd.human(image_size=32, field_of_view_deg=0.5, display="LCD-Apple")
-    paths = rt.FixationalEyeMovements().sample(2, duration_s=0.05, generator=torch.Generator().manual_seed(1))
+    paths = rt.FixationalEyeMovements().sample(
+        2, duration_s=1.0, sample_time_s=0.05, generator=torch.Generator().manual_seed(10)
+    )
+    assert float(paths.abs().max()) > 0.25
     video = torch.rand(2, paths.shape[1], 3, 32, 32, generator=torch.Generator().manual_seed(2))
     out = fe(video, eye_positions_deg=paths)
     assert out.shape == (2, paths.shape[1], fe.sampler.n_cones) and bool(torch.isfinite(out).all())
@@ -213,12 +217,17 @@ def test_the_natural_call_takes_isetbio_fixational_paths():
 def test_a_path_beyond_the_room_is_refused_and_room_can_be_reserved():
     fe = _filling()
     rgb = _rgb(1, 3)
-    too_far = torch.tensor([[(SIZE // 8 + 3) * PIX, 0.0]], dtype=torch.float64)
-    with pytest.raises(ValueError, match=r"off the 48x48 image and its room of 6 x 6 pixels.*eye_room_deg"):
-        fe.mean_excitations(rgb, eye_positions_deg=too_far)
-    roomy = _filling(eye_room_deg=0.2, mosaic=fe.sampler.mosaic)
-    assert roomy.eye_room_px(SIZE, SIZE) == (12.0, 12.0)
-    assert bool(torch.isfinite(roomy.mean_excitations(rgb, eye_positions_deg=too_far)).all())
+    # the default room: the larger of 1/8 of the image (6 px) and 0.5 deg (30 px at 1 arcmin pixels)
+    assert fe.eye_room_px(SIZE, SIZE) == (30.0, 30.0)
+    assert fe.eye_room_px(8000, 400) == (1000.0, 50.0)
+    nine = torch.tensor([[9 * PIX, 0.0]], dtype=torch.float64)
+    assert bool(torch.isfinite(fe.mean_excitations(rgb, eye_positions_deg=nine)).all())
+    with pytest.raises(ValueError, match=r"off the 48x48 image and its room of 30 x 30 pixels.*eye_room_deg"):
+        fe.mean_excitations(rgb, eye_positions_deg=torch.tensor([[0.0, 33 * PIX]], dtype=torch.float64))
+    tight = _filling(eye_room_deg=0.1, mosaic=fe.sampler.mosaic)  # room on request: 6 px
+    assert tight.eye_room_px(SIZE, SIZE) == pytest.approx((6.0, 6.0))
+    with pytest.raises(ValueError, match=r"off the 48x48 image and its room of 6 x 6 pixels"):
+        tight.mean_excitations(rgb, eye_positions_deg=nine)
     none = _filling(eye_room_deg=0.0, mosaic=fe.sampler.mosaic)  # no room: the cones stay on the image
     with pytest.raises(ValueError, match="off the 48x48 image"):
         none.mean_excitations(rgb, eye_positions_deg=torch.tensor([[PIX, 0.0]], dtype=torch.float64))
