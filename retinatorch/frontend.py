@@ -86,6 +86,9 @@ class FrontEndDefaults:
     #: the display's white (:class:`QERankChoice`): 0.1 keeps ranks 3, 3 and 2 (L, M, S) over a 4° standard mosaic
     #: at 5 ms, instead of the 6 of ``qe_rank_tolerance=1e-6``
     qe_error_budget_sd: float = 0.1
+    #: ``FrontEnd.human`` with zones: build only the zones that reach a cone of the mosaic (the others weigh exactly
+    #: zero on every cone; issue #27 §5)
+    prune_zones: bool = True
 
 
 DEFAULTS = FrontEndDefaults()
@@ -434,7 +437,8 @@ class FrontEnd(DerivedStateMixin, nn.Module):
 
     @property
     def n_zones(self) -> int:
-        """The number of optics zones K (1 for shift-invariant optics)."""
+        """The number of optics zones K built (1 for shift-invariant optics; ``FrontEnd.human`` builds only the zones
+        that reach a cone, ``prune_zones``)."""
         return self.optics.n_zones if self.field_optics else 1
 
     def zone_optics(self, zone: int | None = None) -> WavefrontOptics:
@@ -631,8 +635,9 @@ class FrontEnd(DerivedStateMixin, nn.Module):
 
     # ------------------------------------------------------------------ construction
     @staticmethod
-    def _subject_optics(subject, zernike_um, zone_spacing_deg, pupil_diameter_mm, optics_kw):
-        """The optics of ``FrontEnd.human(subject=...)``: one eye at the image centre, or field optics."""
+    def _subject_optics(subject, zernike_um, zone_spacing_deg, pupil_diameter_mm, optics_kw, positions_deg=None):
+        """The optics of ``FrontEnd.human(subject=...)``: one eye at the image centre, or field optics (built only
+        over the zones that reach ``positions_deg``, the cones, when given)."""
         if zernike_um is not None:
             raise ValueError("pass zernike_um or subject, not both")
         if not isinstance(subject, (tuple, list)) or not subject or subject[0] not in ("polans", "jaeken_artal"):
@@ -662,6 +667,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             image_center_deg=center,
             pupil_diameter_mm=pupil_diameter_mm,
             zone_spacing_deg=zone_spacing_deg,
+            receptor_positions_deg=positions_deg,
         )
         if subject[0] == "polans":
             return FieldOptics.from_polans(subject[1], **field, **kw)
@@ -694,6 +700,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         subject=None,
         zone_spacing_deg: float | str | None = None,
         zone_region_deg=None,
+        prune_zones: bool | None = None,
         subtract_central_refraction: bool | None = None,
         qe_error_budget_sd: float | None = None,
         params: FrontEndDefaults | None = None,
@@ -746,7 +753,12 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         else the reference (:func:`~retinatorch.auto_zone_spacing`); the measurements are kept in
         ``fe.zone_spacing_choice``. It builds the reference's zones (one PSF per 0.43 deg² of field) and every tried
         spacing's, so it costs about as much as building them. ``zone_region_deg``: ``(width, height)`` the zones
-        cover, centred on the image (None: the image; ISETBio's demos use 1° less than the mosaic), and
+        cover, centred on the image (None: the image; ISETBio's demos use 1° less than the mosaic).
+        ``prune_zones`` (default :attr:`FrontEndDefaults.prune_zones`, on): only the zones of that grid that reach
+        a cone of the mosaic are built (``receptor_positions_deg`` of
+        :meth:`~retinatorch.optics.FieldOptics.from_polans`): the others weigh exactly zero on every cone, so the
+        excitations are the same, and a region far larger than the mosaic costs no more PSFs than the zones over
+        it (:attr:`n_zones` counts the built ones); ``False`` builds the whole grid. And
         ``subtract_central_refraction`` (None: ISETBio's per-subject lists) go to the subject's optics
         (:meth:`~retinatorch.optics.FieldOptics.from_polans`).
 
@@ -760,6 +772,11 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             params = DEFAULTS
         if not isinstance(params, FrontEndDefaults):
             raise TypeError(f"params must be a FrontEndDefaults or None, got {type(params).__name__}")
+        prune_zones = params.prune_zones if prune_zones is None else prune_zones
+        if not isinstance(prune_zones, bool):
+            raise TypeError(
+                f"prune_zones must be True, False or None, got {prune_zones!r} ({type(prune_zones).__name__})"
+            )
         optics_defaults, mosaic_defaults = WavefrontOpticsDefaults(), ConeMosaicDefaults()
         pigment_defaults = ConePigmentDefaults()
         display = params.display if display is None else display
@@ -828,20 +845,8 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             raise ValueError(f"zone_spacing_deg must be None, a spacing in degrees or 'auto', got {zone_spacing_deg!r}")
         if auto and subject is None:
             raise ValueError("zone_spacing_deg needs a measured subject across the field: pass subject=")
-        if subject is not None:  # ("auto": chosen once the mosaic is built)
-            spacing = params.auto_zone_reference_deg if auto else zone_spacing_deg
-            optics = cls._subject_optics(subject, zernike_um, spacing, pupil_diameter_mm, optics_kw)
-        elif zone_spacing_deg is not None:
+        if subject is None and zone_spacing_deg is not None:
             raise ValueError("zone_spacing_deg needs a measured subject across the field: pass subject=")
-        elif zernike_um is None:
-            optics = WavefrontOptics.from_thibos(pupil_diameter_mm, **optics_kw)
-        else:
-            optics = WavefrontOptics(
-                zernike_um=zernike_um,
-                measured_pupil_diameter_mm=pupil_diameter_mm,
-                pupil_diameter_mm=pupil_diameter_mm,
-                **optics_kw,
-            )
         cx, cy = (float(c) for c in mosaic_center_deg)
         ecc_edge = math.hypot(abs(cx) + (w - 1) * pix / 2, abs(cy) + (h - 1) * pix / 2)
         probe = (
@@ -889,6 +894,20 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             lambda_max_shift_nm=observer.lambda_max_shift_nm,
             learnable=tuple(n for n in observer.learnable if n != "lens_density"),
         )
+        # the optics once the mosaic is known: zones that reach none of its cones are never built
+        reach = sampler.positions_deg if prune_zones else None
+        if subject is not None:  # ("auto": chosen below, on this mosaic)
+            spacing = params.auto_zone_reference_deg if auto else zone_spacing_deg
+            optics = cls._subject_optics(subject, zernike_um, spacing, pupil_diameter_mm, optics_kw, reach)
+        elif zernike_um is None:
+            optics = WavefrontOptics.from_thibos(pupil_diameter_mm, **optics_kw)
+        else:
+            optics = WavefrontOptics(
+                zernike_um=zernike_um,
+                measured_pupil_diameter_mm=pupil_diameter_mm,
+                pupil_diameter_mm=pupil_diameter_mm,
+                **optics_kw,
+            )
         pc = None
         if photocurrent is not None:
             fast = tolerance is not None and tolerance >= PHOTOCURRENT_FIXED_STEP_TOLERANCE
@@ -955,7 +974,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             def make(spacing):
                 if spacing not in built:
                     built[spacing] = cls(
-                        disp, cls._subject_optics(subject, None, spacing, pupil_diameter_mm, optics_kw), sampler
+                        disp, cls._subject_optics(subject, None, spacing, pupil_diameter_mm, optics_kw, reach), sampler
                     )
                 return built[spacing]
 

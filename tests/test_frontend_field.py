@@ -6,7 +6,9 @@ spectral path, each cone's K excitations mixed with ``computeMergingWeights``'s 
 """
 
 import copy
+import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -219,3 +221,96 @@ def test_windows_are_exact_and_smaller_than_the_image():
     )
     (ref1 * torch.linspace(0, 1, sampler.n_cones, dtype=torch.float64)).sum().backward()
     torch.testing.assert_close(g, x.grad, rtol=1e-10, atol=1e-30)
+
+
+def test_pruned_zones_change_no_excitation(fe):
+    # #27 §5: a mosaic over the image's right part reaches 3 of the 5 zones. Reference: the same mosaic through the
+    # whole 5-zone grid (fe's optics, built without receptors). The left-out zones weigh exactly zero on every cone
+    # and the kept zones' weights are the same bits, so the same windows, batches and sums follow: equal to the bit,
+    # on the zoned low-rank path and on the K-pass definition, with the off-axis falloff's ambient term included
+    mosaic = rt.ConeMosaic.generate(size_deg=(0.25, 0.25), center_deg=(5.58, 0.0), seed=1)
+    sampler = rt.ConeMosaicSampling(
+        mosaic, wavelengths_nm=WL, pixel_size_deg=PIX, image_size=SIZE, image_center_deg=(5.0, 0.0)
+    )
+    full = rt.FrontEnd(fe.display, fe.optics, sampler)
+    pruned_optics = rt.FieldOptics.from_polans(
+        6,
+        wavelengths_nm=WL,
+        pixel_size_deg=PIX,
+        image_size=SIZE,
+        image_center_deg=(5.0, 0.0),
+        zone_spacing_deg=0.8,
+        receptor_positions_deg=sampler.positions_deg,
+    )
+    pruned = rt.FrontEnd(fe.display, pruned_optics, sampler)
+    reach = (full.merging_weights() > 0).any(1)
+    assert pruned.n_zones == int(reach.sum()) == 3 and full.n_zones == 5 and pruned.optics.off_axis_falloff
+    assert torch.equal(pruned.merging_weights(), full.merging_weights()[reach])
+    rgb = torch.rand(2, 3, *SIZE, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+    assert torch.equal(pruned(rgb), full(rgb))
+    assert torch.equal(pruned.forward_spectral(rgb), full.forward_spectral(rgb))
+    # a front end whose cones move onto a left-out zone is refused, not mixed without it
+    with torch.no_grad():
+        sampler.positions_deg[:, 0] -= 1.2
+    with pytest.raises(ValueError, match="left out"):
+        pruned(rgb)
+
+
+def test_human_builds_only_the_zones_over_the_mosaic(monkeypatch):
+    # the issue's case: zone_region_deg=(20, 20) at 1 deg spacing over a 2 deg image (here at (5, 0), 20x20 px, two
+    # wavelengths: the counts do not depend on them), 492 zones on the grid. The zone optics are counted, and stood
+    # in for by one optics (the counts need no PSFs; the numbers are tested above). Reference, independent of the
+    # library's pruning: ISETBio's hexagonal grid written out here (its rule, as in tests/optics/test_zones.py), and
+    # each node's nearest cone by brute force; a raised-cosine zone reaches the cones within one spacing
+    built, stand_in = [], []
+    real = rt.WavefrontOptics.from_polans
+
+    def counted(cls, subject, center_deg, **kw):
+        built.append(center_deg)
+        if not stand_in:
+            stand_in.append(real(subject, center_deg, **kw))
+        return stand_in[0]
+
+    monkeypatch.setattr(rt.WavefrontOptics, "from_polans", classmethod(counted))
+    kw = dict(
+        image_size=(20, 20),
+        field_of_view_deg=2.0,
+        display="LCD-Apple",
+        wavelengths_nm=rt.wavelengths_nm(500, 600, 100),
+        mosaic_center_deg=(5.0, 0.0),
+        subject=("polans", 6),
+        zone_spacing_deg=1.0,
+        zone_region_deg=(20, 20),
+        eccentricity_varying=False,
+    )
+    fe = rt.FrontEnd.human(**kw)
+    s, dy = 1.0, math.sqrt(3) / 2
+    nodes = np.array(
+        [
+            (j * s + (i % 2) * s / 2, i * dy)
+            for i in range(math.ceil(20 / dy) + 2)
+            for j in range(math.ceil(20 / s) + 2)
+            if j * s + (i % 2) * s / 2 <= 20 and i * dy <= 20
+        ]
+    )
+    nodes += np.array([5.0, 0.0]) - nodes.mean(0)
+    assert len(nodes) == 492
+    cones = fe.sampler.positions_deg.numpy()
+    nearest = np.sqrt(((nodes[:, None] - cones[None]) ** 2).sum(-1)).min(1)
+    expected = nodes[nearest < s]
+    assert fe.n_zones == len(built) == len(expected) < 30  # (the rest of the 492 reach no cone)
+    key = np.lexsort(expected.T)
+    np.testing.assert_allclose(np.array(built)[np.lexsort(np.array(built).T)], expected[key], rtol=0, atol=1e-12)
+    # every kept zone lies within one spacing of the mosaic's bounding box
+    lo, hi = cones.min(0) - s, cones.max(0) + s
+    assert bool(((np.array(built) > lo) & (np.array(built) < hi)).all())
+    # prune_zones=False builds the whole grid (the issue's 492 optics)
+    built.clear()
+    assert rt.FrontEnd.human(prune_zones=False, **kw).n_zones == len(built) == 492
+    # a zone region smaller than the mosaic: the cones it misses are an error before any optics is built
+    built.clear()
+    with pytest.raises(ValueError, match="reached by no zone"):
+        rt.FrontEnd.human(**{**kw, "zone_spacing_deg": 0.2, "zone_region_deg": (0.4, 0.4)})
+    assert built == []
+    with pytest.raises(TypeError, match="prune_zones"):
+        rt.FrontEnd.human(prune_zones="yes", **kw)

@@ -16,6 +16,13 @@ wavelengths, pixel grid, padding and the image's field position) and their centr
 gives the weights of any receptor positions. Its :meth:`forward` is the definition: the K retinal images of a
 radiance. A front end mixes the excitations (``FrontEnd(display, field_optics, sampler)``).
 
+The subject constructors (:meth:`FieldOptics.from_polans`, :meth:`FieldOptics.from_jaeken_artal`) take the cones
+they serve (``receptor_positions_deg``, as ``FrontEnd.human`` passes its mosaic's) and build only the zones of the
+grid that reach one of them (:func:`~retinatorch.optics.zones.zones_reaching`): a zone farther than its reach
+(one spacing, for the raised cosine) from every cone has a weight of exactly zero on every cone, so leaving it out
+changes no cone's excitation, and its PSFs are never computed. A zone region much larger than the mosaic then
+costs the zones over the mosaic alone.
+
 References:
     ISETBio, ``cones/cmosaic/@cMosaic/oiEnsembleGenerate.m`` and ``computeForOIensemble.m``.
     Polans, Jaeken, McNabb, Artal & Izatt (2015) Optica 2, 124, doi:10.1364/OPTICA.2.000124.
@@ -42,7 +49,7 @@ from torch import nn
 
 from .. import _checks
 from .wavefront_optics import WavefrontOptics, shared_pupil_grids
-from .zones import WEIGHTINGS, ZONE, merging_weights, zone_grid_deg
+from .zones import WEIGHTINGS, ZONE, merging_weights, zone_grid_deg, zone_reach_deg, zones_reaching
 
 __all__ = ["FieldOptics", "FieldOpticsDefaults"]
 
@@ -72,6 +79,11 @@ class FieldOptics(nn.Module):
         zone_spacing_deg: the zones' spacing s (the weights' scale), degrees; None only for one zone.
         weighting: ``"raised cosine"`` or ``"Gaussian"`` (ISETBio's names).
         params: a :class:`FieldOpticsDefaults`.
+        left_out_centers_deg: ``(J, 2)`` the centres of the grid's zones that were not built because they reached
+            none of the receptors the optics were built for (the subject constructors' ``receptor_positions_deg``),
+            or None (none). Kept (a non-persistent buffer, :attr:`left_out_centers_deg`) so that
+            :meth:`merging_weights` refuses positions that one of them would reach, rather than mixing them
+            without it.
 
     Shape:
         ``forward``: ``(B, L, H, W)`` photons/(s·sr·m²·nm) -> ``(B, K, L, H, W)`` photons/(s·m²·nm).
@@ -90,6 +102,7 @@ class FieldOptics(nn.Module):
         zone_spacing_deg: float | None = None,
         weighting: str | None = None,
         params: FieldOpticsDefaults | None = None,
+        left_out_centers_deg=None,
     ):
         super().__init__()
         params, v = _checks.resolve_defaults(params, FieldOpticsDefaults, weighting=weighting)
@@ -133,6 +146,15 @@ class FieldOptics(nn.Module):
         self.weighting = _checks.check_choice(weighting, "weighting", WEIGHTINGS)
         self.zones = nn.ModuleList(zones)
         self.register_buffer("zone_centers_deg", centers.clone())
+        left = torch.zeros(0, 2, dtype=torch.float64) if left_out_centers_deg is None else left_out_centers_deg
+        left = _checks.as_tensor(left, "left_out_centers_deg", dtype=torch.float64)
+        if left.ndim != 2 or left.shape[1] != 2:
+            raise ValueError(f"left_out_centers_deg must have shape (J, 2), got {tuple(left.shape)}")
+        _checks.check_finite(left, "left_out_centers_deg")
+        if left.shape[0] and self.zone_spacing_deg is None:
+            raise ValueError("left_out_centers_deg needs zone_spacing_deg (the zones' reach)")
+        #: ``(J, 2)`` the grid's zones not built (they reached none of the receptors the optics were built for)
+        self.register_buffer("left_out_centers_deg", left.clone(), persistent=False)
 
     # ------------------------------------------------------------------ the zones
     @property
@@ -184,18 +206,32 @@ class FieldOptics(nn.Module):
 
     def merging_weights(self, positions_deg) -> torch.Tensor:
         """``(K, N)`` each receptor's weight on each zone, columns summing to 1
-        (:func:`~retinatorch.optics.zones.merging_weights`; one zone: all ones).
+        (:func:`~retinatorch.optics.zones.merging_weights`; one zone: all ones, unless it is what is left of a
+        pruned grid, whose weights then say which receptors it reaches).
 
         Args:
             positions_deg: ``(N, 2)`` receptor positions (x, y), degrees.
 
         Raises:
-            ValueError: a receptor that no zone reaches (say where), a bad shape.
+            ValueError: a receptor that no zone reaches (say where), a bad shape, a receptor that a zone left out at
+                construction would reach (:attr:`left_out_centers_deg`: the optics were built for other positions).
         """
         p = _checks.check_tensor(positions_deg, "positions_deg")
         if p.ndim != 2 or p.shape[1] != 2:
             raise ValueError(f"positions_deg must have shape (N, 2), got {tuple(p.shape)}")
-        if self.n_zones == 1:
+        left = self.left_out_centers_deg
+        if left.shape[0] and p.shape[0]:
+            near = zones_reaching(left, p, self.zone_spacing_deg, weighting=self.weighting)  # (N,)
+            if bool(near.any()):
+                i = int(torch.nonzero(near)[0])
+                raise ValueError(
+                    f"{int(near.sum())} of {p.shape[0]} positions lie within reach of the {left.shape[0]} zones left "
+                    f"out when these optics were built for other receptors (none of which they reached), e.g. the one "
+                    f"at ({float(p[i, 0]):.4g}, {float(p[i, 1]):.4g}) deg: build the optics for these positions "
+                    "(receptor_positions_deg, or FrontEnd.human on this mosaic) or without pruning "
+                    "(receptor_positions_deg=None, prune_zones=False)"
+                )
+        if self.n_zones == 1 and not left.shape[0]:
             dtype = p.dtype if p.is_floating_point() else torch.float64
             return torch.ones(1, p.shape[0], dtype=dtype, device=p.device)
         return merging_weights(p, self.zone_centers_deg, self.zone_spacing_deg, weighting=self.weighting)
@@ -207,19 +243,72 @@ class FieldOptics(nn.Module):
     # ------------------------------------------------------------------ subject constructors
     @classmethod
     def _from_subject(
-        cls, make, *, image_size, pixel_size_deg, image_center_deg, zone_spacing_deg, zone_region_deg, weighting, params
+        cls,
+        make,
+        *,
+        image_size,
+        pixel_size_deg,
+        image_center_deg,
+        zone_spacing_deg,
+        zone_region_deg,
+        weighting,
+        params,
+        receptor_positions_deg,
     ):
         h, w = _checks.check_size2(image_size, "image_size")
         pix = _checks.check_positive_scalar(pixel_size_deg, "pixel_size_deg")
         center = _checks.check_point2(image_center_deg, "image_center_deg")
+        left = None
         if zone_spacing_deg is None:
             centers = torch.tensor([center], dtype=torch.float64)
         else:
             region = (w * pix, h * pix) if zone_region_deg is None else zone_region_deg
             centers = zone_grid_deg(zone_spacing_deg, region, center, max_zones=(params or DEFAULTS).max_zones)
+            if receptor_positions_deg is not None:  # before any optics: the zones over no receptor are not built
+                weighting = (params or DEFAULTS).weighting if weighting is None else weighting
+                centers, left = cls._zones_over(
+                    centers, receptor_positions_deg, zone_spacing_deg, weighting, region, center
+                )
         with shared_pupil_grids():  # the zones differ only in their coefficients: one pupil grid for all
             zones = [make(tuple(float(v) for v in c)) for c in centers]
-        return cls(zones, centers, zone_spacing_deg=zone_spacing_deg, weighting=weighting, params=params)
+        return cls(
+            zones,
+            centers,
+            zone_spacing_deg=zone_spacing_deg,
+            weighting=weighting,
+            params=params,
+            left_out_centers_deg=left,
+        )
+
+    @staticmethod
+    def _zones_over(centers, positions_deg, spacing, weighting, region, center) -> tuple:
+        """The grid's ``centers`` that reach one of the receptors (:func:`zones_reaching`), in the grid's order, and
+        those left out.
+
+        Raises:
+            ValueError: no zone reaches any receptor, or a receptor that no zone reaches (said before any PSF).
+        """
+        p = _checks.as_tensor(positions_deg, "receptor_positions_deg", dtype=torch.float64)
+        if p.ndim != 2 or p.shape[1] != 2:
+            raise ValueError(f"receptor_positions_deg must have shape (N, 2), got {tuple(p.shape)}")
+        if p.shape[0] == 0:
+            raise ValueError("receptor_positions_deg holds no receptor: there is nothing for the zones to reach")
+        keep = zones_reaching(p, centers, spacing, weighting=weighting)
+        if not bool(keep.any()):
+            (x0, y0), (x1, y1) = p.min(0).values.tolist(), p.max(0).values.tolist()
+            rw, rh = _checks.check_point2(region, "zone_region_deg")
+            raise ValueError(
+                f"no zone of the {len(centers)}-zone grid (spacing {spacing:g} deg over a {rw:g} x {rh:g} deg "
+                f"zone_region_deg centred at ({center[0]:g}, {center[1]:g}) deg) reaches any of the "
+                f"{p.shape[0]} receptors (x {x0:.4g}..{x1:.4g}, y {y0:.4g}..{y1:.4g} deg, each zone reaching "
+                f"{zone_reach_deg(spacing, weighting=weighting):.4g} deg): let zone_region_deg cover the mosaic"
+            )
+        kept = centers[keep]
+        # a receptor that no kept zone may reach: merging_weights says which (the left-out zones reach none)
+        far = ~zones_reaching(kept, p, spacing, weighting=weighting)
+        if bool(far.any()):
+            merging_weights(p[far], kept, spacing, weighting=weighting)
+        return kept, centers[~keep]
 
     @classmethod
     def from_polans(
@@ -237,6 +326,7 @@ class FieldOptics(nn.Module):
         zone_region_deg=None,
         weighting: str | None = None,
         params: FieldOpticsDefaults | None = None,
+        receptor_positions_deg=None,
         **kwargs,
     ) -> FieldOptics:
         """A Polans et al. (2015) right eye, measured at each zone centre
@@ -252,10 +342,16 @@ class FieldOptics(nn.Module):
             zone_spacing_deg: the zone grid's spacing, degrees; None: one zone at the image centre.
             zone_region_deg: ``(width, height)`` the zones cover, degrees, centred on the image (default: the image).
             weighting: the merging weights' profile.
+            receptor_positions_deg: ``(N, 2)`` the positions (x, y, degrees) of the cones the zones serve, or None.
+                Given, only the zones of the grid that reach one of them are built
+                (:func:`~retinatorch.optics.zones.zones_reaching`; each left out weighs exactly zero on all of
+                them), in the grid's order; their PSFs are the only ones computed, and the others' centres are kept
+                in :attr:`left_out_centers_deg`. None builds the whole grid.
             **kwargs: go to each zone's :class:`~retinatorch.optics.WavefrontOptics`.
 
         Raises:
-            ValueError: a zone centre outside the data (the message gives the range), a left eye, a bad subject.
+            ValueError: a zone centre outside the data (the message gives the range), a left eye, a bad subject; with
+                ``receptor_positions_deg``: no zone over the receptors, or a receptor that no zone reaches.
         """
         params = params or DEFAULTS
         pupil = params.pupil_diameter_mm if pupil_diameter_mm is None else pupil_diameter_mm
@@ -283,6 +379,7 @@ class FieldOptics(nn.Module):
             zone_region_deg=zone_region_deg,
             weighting=weighting,
             params=params,
+            receptor_positions_deg=receptor_positions_deg,
         )
 
     @classmethod
@@ -301,6 +398,7 @@ class FieldOptics(nn.Module):
         zone_region_deg=None,
         weighting: str | None = None,
         params: FieldOpticsDefaults | None = None,
+        receptor_positions_deg=None,
         **kwargs,
     ) -> FieldOptics:
         """A Jaeken & Artal (2012) eye, measured at each zone centre's horizontal position
@@ -308,7 +406,8 @@ class FieldOptics(nn.Module):
 
         The data hold the horizontal meridian only: a zone off it takes the data at its horizontal position (y = 0),
         as ISETBio's ``oiEnsembleGenerate`` does, with a warning that says how far off the meridian the zones lie.
-        The other arguments are as :meth:`from_polans`; ``eye`` is ``"right"`` or ``"left"``.
+        The other arguments are as :meth:`from_polans` (``receptor_positions_deg`` included: the off-meridian
+        warning counts the zones built); ``eye`` is ``"right"`` or ``"left"``.
         """
         params = params or DEFAULTS
         pupil = params.pupil_diameter_mm if pupil_diameter_mm is None else pupil_diameter_mm
@@ -339,6 +438,7 @@ class FieldOptics(nn.Module):
             zone_region_deg=zone_region_deg,
             weighting=weighting,
             params=params,
+            receptor_positions_deg=receptor_positions_deg,
         )
         if off:
             warnings.warn(
@@ -352,4 +452,5 @@ class FieldOptics(nn.Module):
 
     def extra_repr(self) -> str:
         s = "None" if self.zone_spacing_deg is None else f"{self.zone_spacing_deg:g} deg"
-        return f"K={self.n_zones}, spacing={s}, weighting={self.weighting!r}"
+        left = f", left out={self.left_out_centers_deg.shape[0]}" if self.left_out_centers_deg.shape[0] else ""
+        return f"K={self.n_zones}, spacing={s}, weighting={self.weighting!r}{left}"

@@ -118,3 +118,43 @@ def test_bad_input_is_a_clear_error(fo6):
         fo.zone_optics(fo.n_zones)
     with pytest.raises(ValueError, match="reached by no zone"):
         fo.merging_weights(torch.tensor([[0.0, 0.0]]))
+
+
+def test_receptor_positions_build_only_the_zones_that_reach_them(fo6, monkeypatch):
+    # #27 §5: the zones of the grid that reach none of the receptors are left out before any optics is built.
+    # Reference: fo6, the whole 5-zone grid built without receptors, and each centre's distance to its nearest
+    # receptor by hand (a raised-cosine zone reaches the receptors within one spacing, 0.8 deg)
+    p = torch.tensor([[5.6, 0.0], [5.7, -0.2], [5.8, 0.1]], dtype=torch.float64)
+    reach = torch.cdist(fo6.zone_centers_deg, p).min(1).values < 0.8
+    assert 1 < int(reach.sum()) < fo6.n_zones  # some zones kept, some left out
+    built = []
+    real = rt.WavefrontOptics.from_polans
+    monkeypatch.setattr(
+        rt.WavefrontOptics, "from_polans", classmethod(lambda cls, *a, **k: built.append(a[1]) or real(*a, **k))
+    )
+    fo = polans(subject=6, zone_spacing_deg=0.8, receptor_positions_deg=p)
+    assert fo.n_zones == len(built) == int(reach.sum())  # one optics per kept zone, none for the others
+    assert torch.equal(fo.zone_centers_deg, fo6.zone_centers_deg[reach])  # in the grid's order
+    assert torch.equal(fo.left_out_centers_deg, fo6.zone_centers_deg[~reach])
+    kept = torch.nonzero(reach).flatten().tolist()
+    for k, j in enumerate(kept):
+        torch.testing.assert_close(fo.zone_optics(k).zernike_um, fo6.zone_optics(j).zernike_um, rtol=0, atol=0)
+    # the receptors' weights: the whole grid's rows for the kept zones, to the bit; the others' rows are zero
+    w6 = fo6.merging_weights(p)
+    assert torch.equal(fo.merging_weights(p), w6[reach]) and not bool(w6[~reach].any())
+    # receptors that a left-out zone would reach (the mosaic moved): refused, not mixed without it
+    with pytest.raises(ValueError, match="left out"):
+        fo.merging_weights(torch.tensor([[4.3, 0.0]], dtype=torch.float64))
+    # a mosaic that no zone reaches, and one that the zones reach only in part: clear errors before any optics
+    built.clear()
+    with pytest.raises(ValueError, match="no zone of the 5-zone grid"):
+        polans(subject=6, zone_spacing_deg=0.8, receptor_positions_deg=torch.tensor([[15.0, 0.0]]))
+    with pytest.raises(ValueError, match=r"reached by no zone.*\(7, 0\) deg"):
+        polans(subject=6, zone_spacing_deg=0.8, receptor_positions_deg=torch.tensor([[5.0, 0.0], [7.0, 0.0]]))
+    with pytest.raises(ValueError, match="no receptor"):
+        polans(subject=6, zone_spacing_deg=0.8, receptor_positions_deg=torch.zeros(0, 2))
+    with pytest.raises(ValueError, match=r"receptor_positions_deg must have shape \(N, 2\)"):
+        polans(subject=6, zone_spacing_deg=0.8, receptor_positions_deg=torch.zeros(3))
+    assert built == []
+    with pytest.raises(ValueError, match="left_out_centers_deg"):
+        rt.FieldOptics([fo.zone_optics(0)], torch.zeros(1, 2), left_out_centers_deg=torch.ones(1, 2))

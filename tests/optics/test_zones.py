@@ -121,3 +121,57 @@ def test_bad_input_is_a_clear_error():
         zones.merging_weights(torch.tensor([[0.0, 0.0], [5.0, 0.0]]), z, 1.0)
     with pytest.raises(ValueError, match="reached by no zone"):  # the Gaussian underflows far away
         zones.merging_weights(torch.tensor([[500.0, 0.0]], dtype=torch.float64), z, 1.0, weighting="Gaussian")
+
+
+def test_reach_is_where_the_raw_weight_becomes_zero():
+    # two zones, one on the receptor (raw weight 1) and one at distance d: w = raw(d) / (1 + raw(d)) is zero exactly
+    # when raw(d) is. Raised cosine: 1 + cos(pi) = 0 from one spacing on. Gaussian (sigma = s/2): exp(-x) underflows
+    # to 0 in float64 past x = 745.13 (IEEE 754: the least subnormal is 4.9e-324 = exp(-744.44)), so the reach is
+    # sigma sqrt(2 * 746); just inside it the weight is a subnormal, still > 0
+    assert zones.zone_reach_deg(0.7) == 0.7
+    assert zones.zone_reach_deg(1.0, weighting="Gaussian") == pytest.approx(0.5 * math.sqrt(1492), rel=1e-15)
+    for kind in zones.WEIGHTINGS:
+        r = zones.zone_reach_deg(1.0, weighting=kind)
+        for d, positive in ((r * (1 + 1e-9), False), (r * 1.5, False), (r * 0.999, True)):
+            w = zones.merging_weights(
+                torch.zeros(1, 2, dtype=torch.float64),
+                torch.tensor([[0.0, 0.0], [d, 0.0]], dtype=torch.float64),
+                1.0,
+                weighting=kind,
+            )
+            assert (float(w[1, 0]) > 0) == positive, (kind, d)
+
+
+@pytest.mark.parametrize("kind", zones.WEIGHTINGS)
+def test_zones_reaching_leaves_out_exactly_the_zones_that_weigh_nothing(kind):
+    # reference: each centre's nearest receptor by brute force (NumPy, every pair) against the reach above
+    s = 0.5 if kind == "raised cosine" else 0.1  # (the Gaussian reaches 19.3 spacings)
+    centers = zones.zone_grid_deg(s, (8.0, 6.0), (1.0, 0.0))
+    p = np.random.default_rng(0).uniform([-0.5, -0.4], [0.7, 0.3], size=(300, 2))
+    nearest = np.sqrt(((centers.numpy()[:, None] - p[None]) ** 2).sum(-1)).min(1)
+    reach = s if kind == "raised cosine" else 0.5 * s * math.sqrt(2 * 746)
+    keep = zones.zones_reaching(torch.as_tensor(p), centers, s, weighting=kind)
+    assert keep.dtype == torch.bool and keep.shape == (len(centers),)
+    np.testing.assert_array_equal(keep.numpy(), nearest < reach + 1e-6)
+    assert 0 < int(keep.sum()) < len(centers) // 2
+    # the whole grid's weights are zero on the left-out rows, and the kept zones alone give the kept rows' very bits
+    # (each distance computed on its own, the zones summed one after another: a zero adds nothing)
+    w = zones.merging_weights(torch.as_tensor(p), centers, s, weighting=kind)
+    assert torch.equal(w[~keep], torch.zeros_like(w[~keep]))
+    assert torch.equal(zones.merging_weights(torch.as_tensor(p), centers[keep], s, weighting=kind), w[keep])
+    # a receptor far from every zone: no zone reaches it
+    assert not bool(zones.zones_reaching(torch.tensor([[50.0, 0.0]]), centers, s, weighting=kind).any())
+
+
+def test_zones_reaching_bad_input_is_a_clear_error():
+    z = zones.zone_grid_deg(1.0, (1.0, 1.0), (0.0, 0.0))
+    with pytest.raises(ValueError, match="no receptor"):
+        zones.zones_reaching(torch.zeros(0, 2), z, 1.0)
+    with pytest.raises(ValueError, match="positions_deg must have shape"):
+        zones.zones_reaching(torch.zeros(3), z, 1.0)
+    with pytest.raises(ValueError, match="zone_spacing_deg"):
+        zones.zones_reaching(torch.zeros(1, 2), z, 0.0)
+    with pytest.raises(ValueError, match="weighting"):
+        zones.zones_reaching(torch.zeros(1, 2), z, 1.0, weighting="gaussian")
+    with pytest.raises(ValueError, match="positions_deg"):
+        zones.zones_reaching(torch.tensor([[float("nan"), 0.0]]), z, 1.0)
