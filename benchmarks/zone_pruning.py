@@ -53,16 +53,14 @@ def main():
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, disk cache {cache}")
     rt.FrontEnd.human(image_size=(16, 16), field_of_view_deg=0.5)  # imports and tables that are not the zones'
     rgb = rt.scene.dead_leaves(128, batch_size=2, generator=torch.Generator().manual_seed(0)).double()
-    rows, out = [], {}
+    out = {}
+    print("| prune_zones | zones | PSF builds | build s | cones |")
+    print("|---|---|---|---|---|", flush=True)
     for prune in (True,) if args.no_unpruned else (True, False):
         fe, builds, seconds = build(prune)
+        print(f"| {prune} | {fe.n_zones} | {builds} | {seconds:.1f} | {fe.sampler.n_cones} |", flush=True)
         with torch.no_grad():
             out[prune] = fe(rgb)
-        rows.append((prune, fe.n_zones, builds, seconds, fe.sampler.n_cones))
-    print("| prune_zones | zones | PSF builds | build s | cones |")
-    print("|---|---|---|---|---|")
-    for prune, zones, builds, seconds, cones in rows:
-        print(f"| {prune} | {zones} | {builds} | {seconds:.1f} | {cones} |")
     if len(out) == 2:
         print(f"max |ΔE| between the two: {float((out[True] - out[False]).abs().max()):.3g}")
 

@@ -304,10 +304,10 @@ class FieldOptics(nn.Module):
                 f"{zone_reach_deg(spacing, weighting=weighting):.4g} deg): let zone_region_deg cover the mosaic"
             )
         kept = centers[keep]
-        # a receptor that no kept zone may reach: merging_weights says which (the left-out zones reach none)
-        far = ~zones_reaching(kept, p, spacing, weighting=weighting)
-        if bool(far.any()):
-            merging_weights(p[far], kept, spacing, weighting=weighting)
+        # a receptor that no kept zone may reach: merging_weights says how many and where, as it would over the
+        # whole grid (the left-out zones reach none)
+        if not bool(zones_reaching(kept, p, spacing, weighting=weighting).all()):
+            merging_weights(p, kept, spacing, weighting=weighting)
         return kept, centers[~keep]
 
     @classmethod
