@@ -8,8 +8,8 @@ time of ``FrontEnd.human`` with the on-disk cache off (one run each, not a best-
 minutes), "max |ΔE|" the largest difference between the two front ends' excitations of two dead-leaves images
 (float64).
 
-Run: ``RETINATORCH_DISK_CACHE=0 .venv/bin/python benchmarks/zone_pruning.py [--no-unpruned]`` (the unpruned
-build takes about a minute per 400 zones on an idle machine).
+Run: ``RETINATORCH_DISK_CACHE=0 .venv/bin/python benchmarks/zone_pruning.py [--no-unpruned]``. The unpruned build
+is the slow part: 71 s in the issue's report, 42 min on a shared 2-CPU machine (``benchmarks/results/zone_pruning.md``).
 """
 
 import argparse
