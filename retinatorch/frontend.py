@@ -90,11 +90,14 @@ class FrontEndDefaults:
     #: the room the retinal image extends beyond each side of the image for eye movements when ``eye_room_deg`` is
     #: None: the larger of a fraction of the image's size along that axis (ISETBio pads the optical image by 1/8 of
     #: its size on each side, ``oiPadParams``: padSize = imSize/8, padValue 'mean photons') and a floor in degrees.
-    #: The floor holds fixational paths of seconds: ISETBio-like paths of 0.2 s reached 10.9 arcmin and of 1 s about
-    #: 0.19 deg (rt.FixationalEyeMovements, 400 paths), beyond the 7.5 arcmin that 1/8 of a 1 deg image allows. Room
+    #: The floor holds fixational paths of seconds: ISETBio-like paths (rt.FixationalEyeMovements) of 0.2 s reached
+    #: 10.9 arcmin (400 paths) and of 1 s up to 0.30 deg (24 paths), beyond the 7.5 arcmin of 1/8 of a 1 deg image. Room
     #: costs nothing until a path uses it (the FFT grid is sized by the largest shift of the call)
     eye_room_fraction: float = 0.125
     eye_room_min_deg: float = 0.5
+    #: ``FrontEnd.human`` with zones: build only the zones that reach a cone of the mosaic (the others weigh exactly
+    #: zero on every cone; issue #27 §5)
+    prune_zones: bool = True
 
 
 DEFAULTS = FrontEndDefaults()
@@ -458,7 +461,8 @@ class FrontEnd(DerivedStateMixin, nn.Module):
 
     @property
     def n_zones(self) -> int:
-        """The number of optics zones K (1 for shift-invariant optics)."""
+        """The number of optics zones K built (1 for shift-invariant optics; ``FrontEnd.human`` builds only the zones
+        that reach a cone, ``prune_zones``)."""
         return self.optics.n_zones if self.field_optics else 1
 
     def zone_optics(self, zone: int | None = None) -> WavefrontOptics:
@@ -655,8 +659,9 @@ class FrontEnd(DerivedStateMixin, nn.Module):
 
     # ------------------------------------------------------------------ construction
     @staticmethod
-    def _subject_optics(subject, zernike_um, zone_spacing_deg, pupil_diameter_mm, optics_kw):
-        """The optics of ``FrontEnd.human(subject=...)``: one eye at the image centre, or field optics."""
+    def _subject_optics(subject, zernike_um, zone_spacing_deg, pupil_diameter_mm, optics_kw, positions_deg=None):
+        """The optics of ``FrontEnd.human(subject=...)``: one eye at the image centre, or field optics (built only
+        over the zones that reach ``positions_deg``, the cones, when given)."""
         if zernike_um is not None:
             raise ValueError("pass zernike_um or subject, not both")
         if not isinstance(subject, (tuple, list)) or not subject or subject[0] not in ("polans", "jaeken_artal"):
@@ -686,6 +691,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             image_center_deg=center,
             pupil_diameter_mm=pupil_diameter_mm,
             zone_spacing_deg=zone_spacing_deg,
+            receptor_positions_deg=positions_deg,
         )
         if subject[0] == "polans":
             return FieldOptics.from_polans(subject[1], **field, **kw)
@@ -718,6 +724,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         subject=None,
         zone_spacing_deg: float | str | None = None,
         zone_region_deg=None,
+        prune_zones: bool | None = None,
         subtract_central_refraction: bool | None = None,
         qe_error_budget_sd: float | None = None,
         eye_room_deg: float | None = None,
@@ -774,7 +781,12 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         else the reference (:func:`~retinatorch.auto_zone_spacing`); the measurements are kept in
         ``fe.zone_spacing_choice``. It builds the reference's zones (one PSF per 0.43 deg² of field) and every tried
         spacing's, so it costs about as much as building them. ``zone_region_deg``: ``(width, height)`` the zones
-        cover, centred on the image (None: the image; ISETBio's demos use 1° less than the mosaic), and
+        cover, centred on the image (None: the image; ISETBio's demos use 1° less than the mosaic).
+        ``prune_zones`` (default :attr:`FrontEndDefaults.prune_zones`, on): only the zones of that grid that reach
+        a cone of the mosaic are built (``receptor_positions_deg`` of
+        :meth:`~retinatorch.optics.FieldOptics.from_polans`): the others weigh exactly zero on every cone, so the
+        excitations are the same, and a region far larger than the mosaic costs no more PSFs than the zones over
+        it (:attr:`n_zones` counts the built ones); ``False`` builds the whole grid. And
         ``subtract_central_refraction`` (None: ISETBio's per-subject lists) go to the subject's optics
         (:meth:`~retinatorch.optics.FieldOptics.from_polans`).
 
@@ -801,6 +813,11 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             params = DEFAULTS
         if not isinstance(params, FrontEndDefaults):
             raise TypeError(f"params must be a FrontEndDefaults or None, got {type(params).__name__}")
+        prune_zones = params.prune_zones if prune_zones is None else prune_zones
+        if not isinstance(prune_zones, bool):
+            raise TypeError(
+                f"prune_zones must be True, False or None, got {prune_zones!r} ({type(prune_zones).__name__})"
+            )
         optics_defaults, mosaic_defaults = WavefrontOpticsDefaults(), ConeMosaicDefaults()
         pigment_defaults = ConePigmentDefaults()
         display = params.display if display is None else display
@@ -869,20 +886,8 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             raise ValueError(f"zone_spacing_deg must be None, a spacing in degrees or 'auto', got {zone_spacing_deg!r}")
         if auto and subject is None:
             raise ValueError("zone_spacing_deg needs a measured subject across the field: pass subject=")
-        if subject is not None:  # ("auto": chosen once the mosaic is built)
-            spacing = params.auto_zone_reference_deg if auto else zone_spacing_deg
-            optics = cls._subject_optics(subject, zernike_um, spacing, pupil_diameter_mm, optics_kw)
-        elif zone_spacing_deg is not None:
+        if subject is None and zone_spacing_deg is not None:
             raise ValueError("zone_spacing_deg needs a measured subject across the field: pass subject=")
-        elif zernike_um is None:
-            optics = WavefrontOptics.from_thibos(pupil_diameter_mm, **optics_kw)
-        else:
-            optics = WavefrontOptics(
-                zernike_um=zernike_um,
-                measured_pupil_diameter_mm=pupil_diameter_mm,
-                pupil_diameter_mm=pupil_diameter_mm,
-                **optics_kw,
-            )
         cx, cy = (float(c) for c in mosaic_center_deg)
         ecc_edge = math.hypot(abs(cx) + (w - 1) * pix / 2, abs(cy) + (h - 1) * pix / 2)
         probe = (
@@ -930,6 +935,20 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             lambda_max_shift_nm=observer.lambda_max_shift_nm,
             learnable=tuple(n for n in observer.learnable if n != "lens_density"),
         )
+        # the optics once the mosaic is known: zones that reach none of its cones are never built
+        reach = sampler.positions_deg if prune_zones else None
+        if subject is not None:  # ("auto": chosen below, on this mosaic)
+            spacing = params.auto_zone_reference_deg if auto else zone_spacing_deg
+            optics = cls._subject_optics(subject, zernike_um, spacing, pupil_diameter_mm, optics_kw, reach)
+        elif zernike_um is None:
+            optics = WavefrontOptics.from_thibos(pupil_diameter_mm, **optics_kw)
+        else:
+            optics = WavefrontOptics(
+                zernike_um=zernike_um,
+                measured_pupil_diameter_mm=pupil_diameter_mm,
+                pupil_diameter_mm=pupil_diameter_mm,
+                **optics_kw,
+            )
         pc = photocurrent if isinstance(photocurrent, PhotocurrentODE) else None
         if photocurrent is not None and pc is None:
             fast = tolerance is not None and tolerance >= PHOTOCURRENT_FIXED_STEP_TOLERANCE
@@ -996,7 +1015,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             def make(spacing):
                 if spacing not in built:
                     built[spacing] = cls(
-                        disp, cls._subject_optics(subject, None, spacing, pupil_diameter_mm, optics_kw), sampler
+                        disp, cls._subject_optics(subject, None, spacing, pupil_diameter_mm, optics_kw, reach), sampler
                     )
                 return built[spacing]
 
