@@ -94,6 +94,8 @@ from . import psychophysics
 from .psychophysics import (
     GaussianNoise,
     GratingStimulus,
+    LinearPoissonNoise,
+    MidgetRGCResponses,
     PhotocurrentResponses,
     PoissonNoise,
     ResponseModel,
@@ -206,6 +208,8 @@ __all__ = [
     "psychophysics",
     "GaussianNoise",
     "GratingStimulus",
+    "LinearPoissonNoise",
+    "MidgetRGCResponses",
     "PhotocurrentResponses",
     "PoissonNoise",
     "ResponseModel",

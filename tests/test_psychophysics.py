@@ -362,3 +362,138 @@ class TestBadInput:
             ps.dprime(object(), a, a)
         with pytest.raises(ValueError, match="percent_correct"):
             ps.percent_correct_to_dprime_2afc(40.0)
+
+
+def make_rgc_fe(center_deg, field_of_view_deg):
+    """A small front end with the midget RGC layer: at the fovea (one cone per centre: an injective ON + OFF map)
+    or at 3° (57 cones, 70 cells whose centres converge: not injective)."""
+    return rt.FrontEnd.human(
+        image_size=24,
+        field_of_view_deg=field_of_view_deg,
+        wavelengths_nm=WL,
+        mosaic_center_deg=center_deg,
+        eccentricity_varying=False,
+        rgc="midget",
+    )
+
+
+@pytest.fixture(scope="module")
+def rgc_fovea():
+    return make_rgc_fe((0.0, 0.0), 0.15)
+
+
+@pytest.fixture(scope="module")
+def rgc_periphery():
+    return make_rgc_fe((3.0, 0.0), 0.25)
+
+
+def cones_only(fe):
+    """The same display, optics and cones without the layer (the constructor's public arguments)."""
+    return rt.FrontEnd(fe.display, fe.optics, fe.sampler)
+
+
+def layer_matrix(fe):
+    """W (M, N) from the layer's forward on each cone alone (the public layer, not the noise model's path)."""
+    with torch.no_grad():
+        return fe.rgc(torch.eye(fe.sampler.n_cones, dtype=torch.float64)).T
+
+
+def dense_dprime(w, mu_a, mu_b, sigma):
+    """The Gaussian-limit d' of r = W n + σ ε written out on the M-side: Δr^T (W diag(μ̄) W^T + σ² I)^+ Δr."""
+    cov = w @ torch.diag((mu_a + mu_b) / 2) @ w.T + sigma**2 * torch.eye(w.shape[0], dtype=w.dtype)
+    dr = w @ (mu_b - mu_a)
+    return torch.sqrt(dr @ (torch.linalg.solve(cov, dr) if sigma > 0 else torch.linalg.pinv(cov, hermitian=True) @ dr))
+
+
+class TestMidgetRGC:
+    def test_additive_noise_only(self, rgc_fovea):
+        # Poisson off: d' = |Δr| / σ with Δr the layer's responses to the two stimuli's excitations (analytic)
+        fe, plain = rgc_fovea, cones_only(rgc_fovea)
+        a, b = ps.grating(fe, 8.0, 0.0), ps.grating(fe, 8.0, 0.02)
+        model = ps.MidgetRGCResponses(fe, noise_sd=2.0, poisson=False)
+        ref = (fe.rgc(plain.mean_excitations(b)) - fe.rgc(plain.mean_excitations(a))).norm() / 2.0
+        torch.testing.assert_close(ps.dprime(model, a, b)[0], ref, rtol=1e-10, atol=0)
+
+    def test_data_processing_equality_and_added_noise(self, rgc_fovea):
+        # the fovea's map (one cone per ON and per OFF centre) is injective: without added noise the ideal observer of
+        # the mRGCs is the cones' (independent reference: rt.dprime on the same front end without the layer), to
+        # round-off; with σ > 0 it is strictly lower, and equals the dense M-side formula (pinv of the M×M covariance,
+        # where the code solves on the N side by the push-through identity)
+        fe, plain = rgc_fovea, cones_only(rgc_fovea)
+        assert ps.MidgetRGCResponses(fe).noise_model("poisson").injective()
+        a = ps.grating(fe, [4.0, 16.0], [0.0, 0.0])
+        b = ps.grating(fe, [4.0, 16.0], [0.01, 0.03])
+        d_cones = ps.dprime(plain, a, b)
+        torch.testing.assert_close(ps.dprime(fe, a, b), d_cones, rtol=1e-10, atol=0)
+        noisy = ps.MidgetRGCResponses(fe, noise_sd=3.0)
+        d_noisy = ps.dprime(noisy, a, b)
+        assert bool((d_noisy < d_cones * (1 - 1e-4)).all())
+        w = layer_matrix(fe)
+        mu_a, mu_b = plain.mean_excitations(a), plain.mean_excitations(b)
+        ref = torch.stack([dense_dprime(w, mu_a[i], mu_b[i], 3.0) for i in range(2)])
+        torch.testing.assert_close(d_noisy, ref, rtol=1e-8, atol=0)
+
+    def test_not_injective_is_lower(self, rgc_periphery):
+        # at 3° the centres converge (57 cones, 70 cells, rank < 57): d' is below the cones' and equals the dense
+        # pseudo-inverse of the (singular) M×M covariance; σ > 0 lowers it further
+        fe, plain = rgc_periphery, cones_only(rgc_periphery)
+        assert not ps.MidgetRGCResponses(fe).noise_model("poisson").injective()
+        a, b = ps.grating(fe, 4.0, 0.0), ps.grating(fe, 4.0, 0.05)
+        d = ps.dprime(fe, a, b)[0]
+        ref = dense_dprime(layer_matrix(fe), plain.mean_excitations(a)[0], plain.mean_excitations(b)[0], 0.0)
+        torch.testing.assert_close(d, ref, rtol=1e-7, atol=0)
+        assert float(d) < 0.999 * float(ps.dprime(plain, a, b)[0])
+        assert float(ps.dprime(ps.MidgetRGCResponses(fe, noise_sd=2.0), a, b)[0]) < float(d)
+
+    def test_gradcheck_float64(self):
+        # the three solution paths (σ > 0 on each side, σ = 0 injective, σ = 0 not injective) are smooth in the means
+        w_tall = torch.randn(7, 4, dtype=torch.float64, generator=gen(20))  # M > N, injective
+        w_wide = torch.randn(3, 5, dtype=torch.float64, generator=gen(21))  # M < N
+        mu_a = 50 + 10 * torch.rand(2, 4, dtype=torch.float64, generator=gen(22))
+        for w, sigma in ((w_tall, 0.0), (w_tall, 2.0), (w_wide, 0.0), (w_wide, 2.0)):
+            nm = ps.LinearPoissonNoise(w, sigma=sigma)
+            a = mu_a if w.shape[1] == 4 else 50 + 10 * torch.rand(2, 5, dtype=torch.float64, generator=gen(23))
+            a = a.clone().requires_grad_(True)
+            b = (a.detach() * 1.05).requires_grad_(True)
+            assert torch.autograd.gradcheck(nm.dprime, (a, b))
+
+    def test_monte_carlo_ideal_and_csf(self, rgc_periphery):
+        # 2AFC with exact Poisson counts through W plus the layer's noise, the Gaussian ideal observer (the linear
+        # discriminant) at the d' = 1 contrast: Φ(1/√2) = 76.02%; ~700 R* per cone, so the discriminant's decision
+        # variable is Gaussian well below the Monte Carlo error; 6000 trials: binomial SE 0.55%, 3 SE
+        fe = rgc_periphery
+        model = ps.MidgetRGCResponses(fe, noise_sd=5.0)
+        t = ps.threshold(model, lambda c: ps.grating(fe, 8.0, c.expand(1)))
+        assert bool(t.found.all())
+        a, b = ps.grating(fe, 8.0, 0.0), ps.grating(fe, 8.0, t.value)
+        r = ps.percent_correct_2afc(model, a, b, trials=6000, generator=gen(30))
+        se = 100 * math.sqrt(0.76 * 0.24 / 6000)
+        assert abs(r.percent_correct - 100 * 0.5 * math.erfc(-1 / 2)) < 3 * se
+        assert "through the linear layer" in r.noise and "additive Gaussian (sigma 5)" in r.noise
+        # the template observer sees the mRGCs' noise-free means W μ; it cannot beat the ideal (3 SE margin)
+        r_t = ps.percent_correct_2afc(model, a, b, trials=6000, observer="template", generator=gen(31))
+        assert 50 < r_t.percent_correct < r.percent_correct + 3 * se
+        c = ps.csf(fe, [2.0, 8.0])
+        assert bool(torch.isfinite(c.threshold_contrast).all()) and "through the linear layer" in c.noise
+
+    def test_bad_input(self, rgc_periphery, fe):
+        a = ps.grating(rgc_periphery, 4.0, 0.0)
+        with pytest.raises(ValueError, match="layer pools 57 cones"):
+            ps.MidgetRGCResponses(fe, rgc_periphery.rgc)
+        with pytest.raises(ValueError, match="noise_sd must be a finite number >= 0"):
+            ps.MidgetRGCResponses(rgc_periphery, noise_sd=-1.0)
+        with pytest.raises(ValueError, match="sigma must be a finite number >= 0"):
+            ps.LinearPoissonNoise(torch.eye(3, dtype=torch.float64), sigma=-0.5)
+        with pytest.raises(ValueError, match="poisson=False needs noise_sd > 0"):
+            ps.MidgetRGCResponses(rgc_periphery, poisson=False)
+        with pytest.raises(ValueError, match="fe has no rgc layer"):
+            ps.MidgetRGCResponses(fe)
+        relu = rt.MidgetRGCLayer(rgc_periphery.rgc.mosaic, nonlinearity="relu")
+        with pytest.raises(ValueError, match="linear layer"):
+            ps.MidgetRGCResponses(rgc_periphery, relu)
+        with pytest.raises(ValueError, match="LinearPoissonNoise"):
+            ps.dprime(rgc_periphery, a, a, noise=ps.GaussianNoise(sigma=1.0))
+        with pytest.raises(ValueError, match=r"cones' rates \(B, N\) = \(B, 3\)"):
+            ps.LinearPoissonNoise(torch.eye(3, dtype=torch.float64)).dprime(torch.ones(1, 4), torch.ones(1, 4))
+        with pytest.raises(ValueError, match="LINEAR_NOISE_MAX_RESPONSES"):
+            ps.LinearPoissonNoise(torch.zeros(ps.LINEAR_NOISE_MAX_RESPONSES + 1, 1))

@@ -62,8 +62,16 @@ References:
 """
 
 from .gratings import CSF, GratingStimulus, csf, encode_linear, grating
-from .models import PhotocurrentResponses, PhotocurrentResponsesDefaults, ResponseModel
-from .noise import POISSON_FORMS, GaussianNoise, NoiseModel, PoissonNoise, StationaryGaussianNoise
+from .models import MidgetRGCResponses, PhotocurrentResponses, PhotocurrentResponsesDefaults, ResponseModel
+from .noise import (
+    LINEAR_NOISE_MAX_RESPONSES,
+    POISSON_FORMS,
+    GaussianNoise,
+    LinearPoissonNoise,
+    NoiseModel,
+    PoissonNoise,
+    StationaryGaussianNoise,
+)
 from .observer import (
     AFFINE_RTOL,
     OBSERVERS,
@@ -96,11 +104,14 @@ __all__ = [
     "PoissonNoise",
     "GaussianNoise",
     "StationaryGaussianNoise",
+    "LinearPoissonNoise",
     "ResponseModel",
     "PhotocurrentResponses",
     "PhotocurrentResponsesDefaults",
+    "MidgetRGCResponses",
     "SVMDefaults",
     "POISSON_FORMS",
+    "LINEAR_NOISE_MAX_RESPONSES",
     "OBSERVERS",
     "AFFINE_RTOL",
 ]

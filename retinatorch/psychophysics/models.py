@@ -13,9 +13,10 @@ from .. import _checks
 from ..frontend import FrontEnd
 from ..photocurrent import PhotocurrentLinear
 from ..photocurrent.noise import noise_psd_pa2_per_hz
-from .noise import GaussianNoise, NoiseModel, PoissonNoise, StationaryGaussianNoise
+from ..rgc import MidgetRGCLayer
+from .noise import GaussianNoise, LinearPoissonNoise, NoiseModel, PoissonNoise, StationaryGaussianNoise
 
-__all__ = ["ResponseModel", "PhotocurrentResponses", "PhotocurrentResponsesDefaults"]
+__all__ = ["ResponseModel", "PhotocurrentResponses", "PhotocurrentResponsesDefaults", "MidgetRGCResponses"]
 
 
 class ResponseModel:
@@ -75,7 +76,7 @@ class _FrontEndModel:
 def _resolve(model, noise):
     """``(mean_fn, NoiseModel, front end or None, description)`` of a model argument."""
     if isinstance(model, FrontEnd):
-        m = _FrontEndModel(model)
+        m = _FrontEndModel(model) if model.rgc is None else MidgetRGCResponses(model)
     elif hasattr(model, "mean_responses") and hasattr(model, "noise_model"):
         m = model
     else:
@@ -219,3 +220,100 @@ class PhotocurrentResponses:
             ev = ev + self._additive_ev[:, None]
             name += " + transduction (Angueyra & Rieke 2013)"
         return StationaryGaussianNoise(ev, self.n_time, name=name)
+
+
+class MidgetRGCResponses:
+    r"""The midget RGCs' responses to images, with the cones' Poisson noise carried through the layer
+    (:class:`LinearPoissonNoise`) and, optionally, the layer's own additive Gaussian noise.
+
+    The layer (:class:`~retinatorch.MidgetRGCLayer`, linear: no nonlinearity, no ``input_contrast``) maps the cones'
+    counts :math:`n` ``(N,)`` to :math:`r = Wn + \sigma\varepsilon` ``(M,)``, :math:`W` its centre-minus-surround
+    matrix (:meth:`~retinatorch.MidgetRGCLayer.linear_response` of the identity), :math:`n_k \sim
+    \text{Poisson}(\mu_k)` with :math:`\mu` the front end's :meth:`~retinatorch.FrontEnd.mean_excitations`. The
+    observer knows :math:`\mu`, so ``mean_responses`` returns the **cones'** rates ``(B, N)``, the parameters of the
+    responses' law; the mRGCs' mean responses are ``noise_model().response_mean(mu)`` :math:`= W\mu` ``(B, M)``
+    (``fe(x)`` without noise). d′ is :class:`LinearPoissonNoise`'s Gaussian-limit form, :math:`d'^2 = \Delta
+    r^\top (W\,\mathrm{diag}(\bar\mu)\,W^\top + \sigma^2 I)^{+}\Delta r`. Without added noise and with :math:`W`
+    injective (the fovea's one cone per ON and per OFF centre) it equals the cones' d′ exactly: the ideal observer
+    of a linear, injective map's outputs is the inputs' (data processing); with ``noise_sd`` > 0, or where centres
+    converge so that there are fewer cells than cones, it is lower. :func:`~retinatorch.psychophysics.dprime` of a
+    front end built with ``FrontEnd.human(..., rgc="midget")`` uses this model.
+
+    The layer's weights are read on every use (gradients reach learnable ones); a nonlinear layer is refused (its
+    noise is not Gaussian-linear). The dense computation takes at most
+    :data:`~retinatorch.psychophysics.LINEAR_NOISE_MAX_RESPONSES` cells and cones.
+
+    Args:
+        fe: the :class:`~retinatorch.FrontEnd` the stimuli are shown through (its cones feed the layer).
+        layer: a :class:`~retinatorch.MidgetRGCLayer` over ``fe``'s cones (None: ``fe.rgc``).
+        noise_sd: the additive Gaussian noise's standard deviation, response units (None: the layer's ``noise_sd``).
+        poisson: carry the cones' Poisson noise through the layer (False: only the additive noise; needs
+            ``noise_sd`` > 0).
+
+    Shape:
+        ``mean_responses(stimuli)``: ``(B, P, H, W)`` -> ``(B, N)`` cone rates (R* per integration time); the noisy
+        responses ``(B, M)``.
+
+    Example:
+        >>> import torch, retinatorch as rt
+        >>> wl = rt.wavelengths_nm(400, 700, 50)
+        >>> fe = rt.FrontEnd.human(image_size=16, field_of_view_deg=0.25, wavelengths_nm=wl, rgc="midget",
+        ...                        eccentricity_varying=False)
+        >>> grey = torch.full((1, 3, 16, 16), 0.5, dtype=torch.float64)
+        >>> plain = rt.FrontEnd(fe.display, fe.optics, fe.sampler)  # the same cones, no layer
+        >>> d_rgc, d_cones = rt.dprime(fe, grey, grey * 1.01), rt.dprime(plain, grey, grey * 1.01)
+        >>> bool(torch.allclose(d_rgc, d_cones, rtol=1e-9))  # the fovea's ON + OFF map is injective
+        True
+        >>> model = rt.MidgetRGCResponses(fe, noise_sd=1.0)
+        >>> bool(rt.dprime(model, grey, grey * 1.01) < d_cones)
+        True
+    """
+
+    def __init__(self, fe: FrontEnd, layer: MidgetRGCLayer | None = None, *, noise_sd=None, poisson: bool = True):
+        if not isinstance(fe, FrontEnd):
+            raise TypeError(f"fe must be a FrontEnd, got {type(fe).__name__}")
+        layer = fe.rgc if layer is None else layer
+        if layer is None:
+            raise ValueError("fe has no rgc layer: pass layer= (a MidgetRGCLayer over its cones)")
+        if not isinstance(layer, MidgetRGCLayer):
+            raise TypeError(f"layer must be a MidgetRGCLayer, got {type(layer).__name__}")
+        n = fe.sampler.n_cones
+        if layer.n_cones != n:
+            raise ValueError(f"layer pools {layer.n_cones} cones, but the front end's mosaic has {n}")
+        if layer.nonlinearity is not None or layer.input_contrast:
+            raise ValueError(
+                "MidgetRGCResponses needs a linear layer (nonlinearity=None, input_contrast=False): the noise is "
+                f"carried through W linearly; got nonlinearity={layer.nonlinearity!r}, "
+                f"input_contrast={layer.input_contrast}"
+            )
+        sd = layer.noise_sd if noise_sd is None else noise_sd
+        self.noise_sd = _checks.check_nonnegative_scalar(sd, "noise_sd")
+        if not isinstance(poisson, bool):
+            raise TypeError(f"poisson must be True or False, got {poisson!r}")
+        if not poisson and self.noise_sd == 0:
+            raise ValueError("poisson=False needs noise_sd > 0 (otherwise the responses have no noise)")
+        self.front_end, self.layer, self.poisson = fe, layer, poisson
+        self.name = f"midget RGC responses ({layer.n_cells} cells, linear centre - surround of {n} cones)"
+
+    def weights(self) -> torch.Tensor:
+        """``(M, N)`` the layer's linear map :math:`W`, float64 (its response to each cone alone)."""
+        eye = torch.eye(self.layer.n_cones, dtype=torch.float64, device=self.layer.polarity.device)
+        return self.layer.linear_response(eye).T
+
+    def mean_responses(self, stimuli: torch.Tensor) -> torch.Tensor:
+        """The cones' mean rates ``(B, N)`` (what the observer knows; the mRGCs' means are ``W`` times them)."""
+        return self.front_end.mean_excitations(stimuli)
+
+    def noise_model(self, noise) -> NoiseModel:
+        """``"poisson"`` (default): :class:`LinearPoissonNoise` through the layer with ``noise_sd``; or a
+        :class:`LinearPoissonNoise`."""
+        if isinstance(noise, LinearPoissonNoise):
+            return noise
+        if isinstance(noise, NoiseModel):
+            raise ValueError(
+                "the mRGC responses' means are the cones' rates carried through the layer: noise must be 'poisson' "
+                "or a LinearPoissonNoise; for another noise on the layer's outputs wrap it as "
+                "ResponseModel(lambda x: layer(fe.mean_excitations(x)), noise, front_end=fe)"
+            )
+        _checks.check_choice(noise, "noise", ("poisson",))
+        return LinearPoissonNoise(self.weights, sigma=self.noise_sd, poisson=self.poisson)

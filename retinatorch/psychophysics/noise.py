@@ -3,13 +3,22 @@ variable (:mod:`retinatorch.psychophysics`)."""
 
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import torch
 
 from .. import _checks
 
-__all__ = ["NoiseModel", "PoissonNoise", "GaussianNoise", "StationaryGaussianNoise", "POISSON_FORMS"]
+__all__ = [
+    "NoiseModel",
+    "PoissonNoise",
+    "GaussianNoise",
+    "StationaryGaussianNoise",
+    "LinearPoissonNoise",
+    "POISSON_FORMS",
+    "LINEAR_NOISE_MAX_RESPONSES",
+]
 
 #: The d′ forms under Poisson noise (:mod:`retinatorch.psychophysics`).
 POISSON_FORMS = ("gaussian-limit", "likelihood-ratio", "j-divergence")
@@ -21,9 +30,15 @@ class NoiseModel:
     Subclasses implement :meth:`dprime` ``(mu_a, mu_b) -> (B,)``, :meth:`sample` ``(mu, generator) -> mu``'s
     shape and :meth:`log_likelihood_ratio` ``(x, mu_a, mu_b) -> (S,)`` (the log likelihood ratio of ``b`` over
     ``a`` of samples ``x`` ``(S, ...)``, ``mu`` of the response shape). ``name`` says which noise it is.
+    :meth:`response_mean` maps the means the observer knows to the mean of the noisy responses it sees: the means
+    themselves for every noise but :class:`LinearPoissonNoise`, whose means are the cones' rates.
     """
 
     name = "noise"
+
+    def response_mean(self, mu: torch.Tensor) -> torch.Tensor:
+        """The mean of the noisy responses (``sample``'s) of means ``mu``: ``mu`` itself."""
+        return mu
 
     def dprime(self, mu_a: torch.Tensor, mu_b: torch.Tensor, *, form: str = "gaussian-limit") -> torch.Tensor:
         raise NotImplementedError
@@ -188,3 +203,213 @@ class StationaryGaussianNoise(NoiseModel):
         xspec = torch.fft.rfft(x - (mu_a + mu_b).reshape(1, self.n_time, -1) / 2, dim=-2)
         prod = xspec.real * dspec.real + xspec.imag * dspec.imag
         return (prod * self._weights(x.dtype, x.device)).sum((-2, -1))
+
+
+#: The most responses (M) or cones (N) :class:`LinearPoissonNoise` handles: it works with the dense (M, N) weights and
+#: one min(M, N)² covariance per stimulus pair (8192: 512 MiB per float64 matrix).
+LINEAR_NOISE_MAX_RESPONSES = 8192
+
+
+class LinearPoissonNoise(NoiseModel):
+    r"""The cones' Poisson noise carried through a linear layer, plus optional additive Gaussian noise.
+
+    The observer sees :math:`r = W n + \sigma\varepsilon`, :math:`n_k \sim \text{Poisson}(\mu_k)` the cones' counts,
+    :math:`W` ``(M, N)`` the layer's linear map (e.g. the midget RGCs' centre minus surround,
+    :class:`~retinatorch.psychophysics.MidgetRGCResponses`), :math:`\varepsilon \sim N(0, I_M)`. The means this
+    noise takes (``mu_a``, ``mu_b``, ``(B, N)``) are the **cones'** rates, the parameters of the responses' law;
+    :meth:`response_mean` gives the responses' mean :math:`W\mu` ``(B, M)``. The covariance is
+    :math:`\Sigma = W\,\mathrm{diag}(\mu)\,W^\top + \sigma^2 I`, and d′ is the Gaussian-limit form of the cones'
+    (:class:`PoissonNoise`) with the covariance at the pair's mean :math:`\bar\mu = (\mu_a + \mu_b)/2`:
+
+    .. math:: d'^2 = \Delta r^\top \bar\Sigma^{+} \Delta r, \qquad \Delta r = W(\mu_b - \mu_a),
+              \quad \bar\Sigma = W\,\mathrm{diag}(\bar\mu)\,W^\top + \sigma^2 I.
+
+    With :math:`A = W\,\mathrm{diag}(\bar\mu)^{1/2}` and :math:`z = \mathrm{diag}(\bar\mu)^{-1/2}\,\Delta\mu` (0 where
+    :math:`\bar\mu = 0`: such a cone carries nothing), :math:`\Delta r = Az` and
+    :math:`d'^2 = z^\top A^\top(AA^\top + \sigma^2 I)^{+}Az`. Computed on the smaller side (Cholesky):
+
+    * :math:`\sigma > 0`: :math:`\bar\Sigma` is positive definite; :math:`d'^2 = \Delta r^\top\bar\Sigma^{-1}\Delta r`
+      (:math:`M \le N`) or, by the push-through identity, :math:`z^\top (A^\top A + \sigma^2 I)^{-1} A^\top A z`
+      (:math:`M > N`): the same number.
+    * :math:`\sigma = 0` and :math:`W` injective (rank N; checked once per instance from the eigenvalues of
+      :math:`W^\top W`): :math:`A^\top(AA^\top)^{+}A` is the identity, so :math:`d'^2 = \|z\|^2 = \sum_k
+      \Delta\mu_k^2/\bar\mu_k`, **the cones' d′ exactly**: a linear, injective map loses nothing, and the
+      ideal observer of its outputs is the cones' (the data-processing inequality, met with equality). The ON and
+      OFF midget mosaics of the fovea (one cone per centre, M = 2N) are such a map; :math:`\bar\Sigma` is then
+      singular (rank N), and the pseudo-inverse on its column space is what this computes.
+    * :math:`\sigma = 0` and :math:`W` not injective (e.g. fewer cells than cones, where centres converge): the
+      pseudo-inverse, from the eigendecomposition of the smaller Gram matrix (eigenvalues below
+      :math:`\max(M, N)\,\epsilon\,\lambda_\max` dropped): :math:`d'` is then at most the cones'. Its gradient
+      is not defined where the retained eigenvalues are repeated: give ``sigma > 0`` to train on it.
+
+    Adding :math:`\sigma > 0` lowers d′ strictly below the :math:`\sigma = 0` value (wherever that is > 0).
+    ``poisson=False`` drops the cones' noise: :math:`\bar\Sigma = \sigma^2 I`, :math:`d' = \|W\Delta\mu\|/\sigma`
+    (ISETBio's ``nreNoisyInstancesGaussian`` on the layer's outputs), exact.
+
+    The ideal observer of :func:`~retinatorch.psychophysics.percent_correct_2afc` (``log_likelihood_ratio``) is
+    the Gaussian one, the linear discriminant :math:`(x - W\bar\mu)^\top \bar\Sigma^{+} \Delta r` (the exact
+    likelihood of :math:`Wn + \sigma\varepsilon` has no closed form); with many counts per cone its 2AFC percent
+    correct is :math:`\Phi(d'/\sqrt2)`. ``sample`` draws exact Poisson counts through :math:`W`.
+
+    Args:
+        weights: ``(M, N)`` the linear map :math:`W` (response units per R*), or a callable ``() -> (M, N)`` called
+            on every use (so that gradients reach learnable weights each time); cast to the means' dtype and
+            device. Both M and N at most :data:`LINEAR_NOISE_MAX_RESPONSES` (the dense computation's limit).
+        sigma: the additive Gaussian noise's standard deviation, response units (>= 0).
+        poisson: carry the cones' Poisson noise through :math:`W` (default); False needs ``sigma > 0``.
+        name: the description (None: built from the settings).
+
+    Shape:
+        means ``(B, N)``; samples and :meth:`response_mean` ``(B, M)``; d′ ``(B,)``.
+
+    Example:
+        >>> w = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]], dtype=torch.float64)  # ON, OFF
+        >>> a = torch.tensor([[100.0, 100.0]], dtype=torch.float64)
+        >>> b = torch.tensor([[110.0, 100.0]], dtype=torch.float64)
+        >>> round(float(LinearPoissonNoise(w).dprime(a, b)), 4)  # the cones': 10 / sqrt(105)
+        0.9759
+        >>> round(float(LinearPoissonNoise(w, sigma=10.0).dprime(a, b)), 4)  # 10 / sqrt(105 + 10² / 2): ON, OFF average
+        0.8032
+    """
+
+    def __init__(self, weights, *, sigma: float = 0.0, poisson: bool = True, name: str | None = None):
+        if not isinstance(poisson, bool):
+            raise TypeError(f"poisson must be True or False, got {poisson!r}")
+        self.sigma = _checks.check_nonnegative_scalar(sigma, "sigma")
+        if not math.isfinite(self.sigma):
+            raise ValueError(f"sigma must be finite, got {sigma!r}")
+        if not poisson and self.sigma == 0:
+            raise ValueError("poisson=False needs sigma > 0 (otherwise the responses have no noise)")
+        self.poisson = poisson
+        self._weights_fn = weights if callable(weights) and not isinstance(weights, torch.Tensor) else None
+        if self._weights_fn is None:
+            self._check_weights(weights)
+            self._fixed = weights
+        self.n_responses, self.n_cones = (self._fixed if self._weights_fn is None else self._weights()).shape
+        self._injective = None
+        parts = []
+        if poisson:
+            parts.append("cone Poisson noise through the linear layer (W diag(mu) W^T)")
+        if self.sigma > 0:
+            parts.append(f"additive Gaussian (sigma {self.sigma:g})")
+        self.name = name if name is not None else " + ".join(parts)
+
+    @staticmethod
+    def _check_weights(w):
+        w = _checks.check_tensor(w, "weights")
+        if w.ndim != 2:
+            raise ValueError(f"weights must be an (M, N) matrix (responses x cones), got shape {tuple(w.shape)}")
+        if max(w.shape) > LINEAR_NOISE_MAX_RESPONSES:
+            raise ValueError(
+                f"LinearPoissonNoise computes densely with at most LINEAR_NOISE_MAX_RESPONSES = "
+                f"{LINEAR_NOISE_MAX_RESPONSES} responses and cones, got weights of shape {tuple(w.shape)}: use a "
+                "smaller field"
+            )
+        if not bool(torch.isfinite(w).all()):
+            raise ValueError("weights must be finite")
+        return w
+
+    def _weights(self) -> torch.Tensor:
+        return self._fixed if self._weights_fn is None else self._check_weights(self._weights_fn())
+
+    def _check_means(self, mu: torch.Tensor, name: str) -> None:
+        if mu.ndim != 2 or mu.shape[1] != self.n_cones:
+            raise ValueError(
+                f"{name} must be the cones' rates (B, N) = (B, {self.n_cones}) (the layer's inputs), got "
+                f"{tuple(mu.shape)}"
+            )
+        if self.poisson and _checks.input_checks_enabled() and bool((mu < 0).any()):
+            raise ValueError(f"{name}: Poisson noise needs rates >= 0 (counts), got a negative rate")
+
+    def injective(self) -> bool:
+        """Whether :math:`W` has rank N (its Gram matrix's eigenvalues above :math:`N\\epsilon\\lambda_\\max`),
+        computed once per instance in float64."""
+        if self._injective is None:
+            w = self._weights().detach().to(torch.float64)
+            m, n = w.shape
+            if m < n:
+                self._injective = False
+            else:
+                ev = torch.linalg.eigvalsh(w.T @ w)
+                self._injective = bool(ev[0] > n * torch.finfo(torch.float64).eps * ev[-1].clamp(min=0))
+        return self._injective
+
+    def response_mean(self, mu):
+        return mu @ self._weights().to(mu).T
+
+    def _whiten(self, mu_a, mu_b):
+        """``(A (B, M, N), z (B, N), Δr (B, M), W)``."""
+        w = self._weights().to(mu_a)
+        mbar = (mu_a + mu_b) / 2
+        diff = mu_b - mu_a
+        pos = mbar > 0
+        root = torch.sqrt(mbar.clamp(min=torch.finfo(mbar.dtype).tiny))
+        z = torch.where(pos, diff / root, torch.zeros_like(diff))
+        a = w[None] * torch.where(pos, root, torch.zeros_like(root))[:, None, :]
+        return a, z, diff @ w.T, w
+
+    def _solve_template(self, mu_a, mu_b, need_template: bool = True):
+        """``(d'² (B,), t (B, M) or None)`` with :math:`t = \\bar\\Sigma^{+}\\Delta r`."""
+        if not self.poisson:
+            w = self._weights().to(mu_a)
+            dr = (mu_b - mu_a) @ w.T
+            s2 = self.sigma**2
+            return (dr * dr).sum(1) / s2, dr / s2
+        a, z, dr, _ = self._whiten(mu_a, mu_b)
+        m, n = a.shape[-2:]
+        s2 = self.sigma**2
+        if s2 > 0:
+            if m <= n:
+                cov = a @ a.transpose(-1, -2) + s2 * torch.eye(m, dtype=a.dtype, device=a.device)
+                t = torch.cholesky_solve(dr[..., None], torch.linalg.cholesky(cov))[..., 0]
+            else:
+                gram = a.transpose(-1, -2) @ a
+                g = gram + s2 * torch.eye(n, dtype=a.dtype, device=a.device)
+                u = torch.cholesky_solve(z[..., None], torch.linalg.cholesky(g))[..., 0]  # (A^T A + s² I)^-1 z
+                t = (a @ u[..., None])[..., 0]  # push-through: (A A^T + s² I)^-1 A z = A (A^T A + s² I)^-1 z
+            return (dr * t).sum(1), t
+        if self.injective():
+            # A^T (A A^T)^+ A = I: d'² = |z|², the cones'; t = A (A^T A)^+ z (A^T A is singular only where a cone's
+            # mean is 0, and such a cone's z is 0: its column is left out through the pseudo-inverse below)
+            d2 = (z * z).sum(1)
+            return d2, (self._pinv_apply(a.transpose(-1, -2) @ a, z, left=a) if need_template else None)
+        gram = a @ a.transpose(-1, -2) if m <= n else a.transpose(-1, -2) @ a
+        if m <= n:
+            t = self._pinv_apply(gram, dr)
+            return (dr * t).sum(1), t
+        t = self._pinv_apply(gram, z, left=a)
+        return (dr * t).sum(1), t
+
+    @staticmethod
+    def _pinv_apply(gram, v, left=None):
+        """``gram⁺ v`` (then ``left @`` it) by the eigendecomposition, eigenvalues below max(dim) eps λmax dropped."""
+        ev, vec = torch.linalg.eigh(gram)
+        tol = gram.shape[-1] * torch.finfo(gram.dtype).eps * ev[..., -1:].clamp(min=0)
+        inv = torch.where(ev > tol, 1.0 / torch.where(ev > tol, ev, torch.ones_like(ev)), torch.zeros_like(ev))
+        out = (vec @ (inv[..., None] * (vec.transpose(-1, -2) @ v[..., None])))[..., 0]
+        return out if left is None else (left @ out[..., None])[..., 0]
+
+    def dprime(self, mu_a, mu_b, *, form: str = "gaussian-limit") -> torch.Tensor:
+        _checks.check_choice(form, "form", ("gaussian-limit",))
+        self._check_means(mu_a, "mu_a")
+        self._check_means(mu_b, "mu_b")
+        d2 = self._solve_template(mu_a, mu_b, need_template=False)[0]
+        return torch.sqrt(d2.clamp(min=0))
+
+    def sample(self, mu, generator=None) -> torch.Tensor:
+        mu = mu.detach()
+        self._check_means(mu, "mu")
+        w = self._weights().detach().to(mu)
+        counts = torch.poisson(mu.clamp(min=0), generator=generator) if self.poisson else mu
+        r = counts @ w.T
+        if self.sigma > 0:
+            r = r + self.sigma * torch.randn(r.shape, generator=generator, dtype=r.dtype, device=r.device)
+        return r
+
+    def log_likelihood_ratio(self, x, mu_a, mu_b) -> torch.Tensor:
+        a, b = mu_a.reshape(1, -1), mu_b.reshape(1, -1)
+        self._check_means(a, "mu_a")
+        _, t = self._solve_template(a, b)
+        w = self._weights().to(a)
+        centre = ((a + b) / 2) @ w.T
+        return (_flat(x) - centre) @ t[0]

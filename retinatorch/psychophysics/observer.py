@@ -256,7 +256,7 @@ def percent_correct_2afc(
         if observer == "ideal":
             da, db = nm.log_likelihood_ratio(xa, mu_a, mu_b), nm.log_likelihood_ratio(xb, mu_a, mu_b)
         elif observer == "template":
-            w = (mu_b - mu_a).reshape(-1)
+            w = (nm.response_mean(mu_b[None]) - nm.response_mean(mu_a[None])).reshape(-1)
             da, db = _flat(xa) @ w, _flat(xb) @ w
         else:
             ta, tb = _flat(draw(mu_a, n_train)), _flat(draw(mu_b, n_train))
