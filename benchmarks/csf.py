@@ -11,8 +11,11 @@ criterion d′ = 1 (76% correct) and ISETBioCSFGenerator's 81.606% correct (d′
 * photocurrents (linearised at the background, 0.1 s flash, 0.4 s window at 1 ms), Gaussian photon noise at the
   background plus the transduction noise (Angueyra & Rieke 2013): ``rt.csf(PhotocurrentResponses(fe, grey), f)``;
   also without the transduction noise (equal to the excitations' up to the background-variance approximation);
-* the mRGCs (issue #28): not on this branch; they plug in as ``ResponseModel(lambda x: rgc(fe.mean_excitations(x)),
-  GaussianNoise(sigma=...), front_end=fe)``.
+* the midget RGCs (issue #28, ``FrontEnd.human(..., rgc="midget")``: ON and OFF, linear centre minus surround),
+  the cones' Poisson noise carried through the layer (``MidgetRGCResponses``, ``LinearPoissonNoise``): without
+  added noise (``rt.csf(fe_rgc, f)``: the fovea's map is injective, so this equals the excitations' CSF, the
+  data-processing equality), and with additive Gaussian noise of the median background cone's photon-noise
+  standard deviation (σ = √μ̃ R*) on every cell.
 
 Each CSF is one batched threshold search (all 8 frequencies per front-end call). Timed once each (a short run);
 construction separately. Run: ``.venv/bin/python benchmarks/csf.py``. ISETBioCSFGenerator computes one frequency
@@ -57,6 +60,22 @@ def main():
     c_pc0, t_pc0 = timed(lambda: rt.csf(pc0, FREQUENCIES_CPD))
     rows["photocurrents, photon noise only"] = (c_pc0, t_pc0)
 
+    fe_rgc, t_rgc_build = timed(
+        lambda: rt.FrontEnd.human(
+            image_size=128, field_of_view_deg=0.5, mean_luminance_cd_m2=40.0, integration_time_s=0.1, rgc="midget"
+        )
+    )
+    print(
+        f"front end with midget RGCs: {fe_rgc.rgc.n_cells} cells over {fe_rgc.sampler.n_cones} cones, built in "
+        f"{t_rgc_build:.2f} s"
+    )
+    c_rgc, t_rgc = timed(lambda: rt.csf(fe_rgc, FREQUENCIES_CPD))
+    rows["mRGCs, cone Poisson through the layer"] = (c_rgc, t_rgc)
+    sigma = float(fe_rgc.mean_excitations(grey)[0].median().sqrt())
+    rgc_noisy = rt.MidgetRGCResponses(fe_rgc, noise_sd=sigma)
+    c_rgc_n, t_rgc_n = timed(lambda: rt.csf(rgc_noisy, FREQUENCIES_CPD))
+    rows[f"mRGCs, cone Poisson through the layer + Gaussian sigma {sigma:.1f} R*"] = (c_rgc_n, t_rgc_n)
+
     print()
     print("Task: 2AFC grating detection, signal known exactly; observer: ideal (Gaussian-limit d'); sensitivity =")
     print("1 / Michelson contrast at threshold. Criterion d' = 1 unless stated.")
@@ -72,6 +91,11 @@ def main():
         + ", ".join(f"{float(r):.3f}" for r in ratio)
         + f" (spread {float(ratio.max() / ratio.min()):.3f}x across frequency)"
     )
+
+    r_rgc = c_rgc.sensitivity / c_exc.sensitivity
+    r_rgc_n = c_rgc_n.sensitivity / c_exc.sensitivity
+    print("mRGCs / excitations, no added noise: " + ", ".join(f"{float(r):.6f}" for r in r_rgc))
+    print(f"mRGCs / excitations, sigma {sigma:.1f} R*: " + ", ".join(f"{float(r):.3f}" for r in r_rgc_n))
 
     # the observers at the excitations' threshold at 8 c/deg (2AFC Monte Carlo, Poisson counts, 1000 test trials)
     i = FREQUENCIES_CPD.index(8.0)

@@ -4,8 +4,9 @@ The task throughout is two-alternative forced choice (2AFC) between two stimuli 
 noise-free mean responses :math:`\mu_a, \mu_b` are known exactly to the observer (signal known exactly), as in
 ISETBio's ISETBioCSFGenerator. The responses are any response model's (section *Response models* below): the
 cone excitations of a :class:`~retinatorch.FrontEnd` with their Poisson photon noise (the default), the cones'
-photocurrents with photon and transduction noise (:class:`PhotocurrentResponses`), or any callable of the
-stimuli (e.g. a midget RGC layer on the excitations) with a stated :class:`GaussianNoise`.
+photocurrents with photon and transduction noise (:class:`PhotocurrentResponses`), the midget RGCs with the cones'
+Poisson noise carried through the linear layer (:class:`MidgetRGCResponses`, :class:`LinearPoissonNoise`), or any
+callable of the stimuli with a stated :class:`GaussianNoise`.
 
 **d′ under Poisson noise** (independent cones :math:`k`), the issue's Gaussian-limit form:
 
@@ -41,6 +42,9 @@ stimuli and in the front end's learnable parameters (e.g. ``Observer(learnable=.
   integration time, with ``noise="poisson"`` (its photon noise; the sampler's ``noise`` setting is not read),
   ``"gaussian"`` (its differentiable surrogate :math:`\mu + \sqrt\mu\,\varepsilon`, the same d′) or a
   :class:`NoiseModel`;
+* a :class:`~retinatorch.FrontEnd` with a midget RGC layer (``FrontEnd.human(..., rgc="midget")``): its mRGCs,
+  :class:`MidgetRGCResponses` (the cones' Poisson noise through the layer, plus the layer's ``noise_sd``); without
+  added noise and with the fovea's injective ON + OFF map, d′ is the cones' exactly (data processing);
 * any object with ``mean_responses(stimuli) -> (B, ...)`` and ``noise_model(noise) -> NoiseModel``, such as
   :class:`PhotocurrentResponses` (the cones' photocurrents ``(B, T, N)`` pA) and :class:`ResponseModel`, which
   wraps any callable: a midget RGC layer on the excitations plugs in as

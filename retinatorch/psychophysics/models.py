@@ -239,9 +239,10 @@ class MidgetRGCResponses:
     converge so that there are fewer cells than cones, it is lower. :func:`~retinatorch.psychophysics.dprime` of a
     front end built with ``FrontEnd.human(..., rgc="midget")`` uses this model.
 
-    The layer's weights are read on every use (gradients reach learnable ones); a nonlinear layer is refused (its
-    noise is not Gaussian-linear). The dense computation takes at most
-    :data:`~retinatorch.psychophysics.LINEAR_NOISE_MAX_RESPONSES` cells and cones.
+    The layer's weights are read each time a noise model is made (once per call of
+    :func:`~retinatorch.psychophysics.dprime`, :func:`~retinatorch.psychophysics.threshold`, ...; gradients reach
+    learnable ones); a nonlinear layer is refused (its noise is not Gaussian-linear). The dense computation takes
+    at most :data:`~retinatorch.psychophysics.LINEAR_NOISE_MAX_RESPONSES` cells and cones.
 
     Args:
         fe: the :class:`~retinatorch.FrontEnd` the stimuli are shown through (its cones feed the layer).
@@ -316,4 +317,4 @@ class MidgetRGCResponses:
                 "ResponseModel(lambda x: layer(fe.mean_excitations(x)), noise, front_end=fe)"
             )
         _checks.check_choice(noise, "noise", ("poisson",))
-        return LinearPoissonNoise(self.weights, sigma=self.noise_sd, poisson=self.poisson)
+        return LinearPoissonNoise(self.weights(), sigma=self.noise_sd, poisson=self.poisson)

@@ -287,6 +287,7 @@ class LinearPoissonNoise(NoiseModel):
             self._fixed = weights
         self.n_responses, self.n_cones = (self._fixed if self._weights_fn is None else self._weights()).shape
         self._injective = None
+        self._grams = {}
         parts = []
         if poisson:
             parts.append("cone Poisson noise through the linear layer (W diag(mu) W^T)")
@@ -321,73 +322,84 @@ class LinearPoissonNoise(NoiseModel):
         if self.poisson and _checks.input_checks_enabled() and bool((mu < 0).any()):
             raise ValueError(f"{name}: Poisson noise needs rates >= 0 (counts), got a negative rate")
 
+    def _gram(self, w: torch.Tensor) -> torch.Tensor:
+        """``W^T W`` ``(N, N)`` in ``w``'s dtype, kept per dtype for fixed weights that need no gradient."""
+        if self._weights_fn is not None or w.requires_grad:
+            return w.T @ w
+        key = (w.dtype, w.device)
+        if key not in self._grams:
+            self._grams[key] = w.T @ w
+        return self._grams[key]
+
     def injective(self) -> bool:
-        """Whether :math:`W` has rank N (its Gram matrix's eigenvalues above :math:`N\\epsilon\\lambda_\\max`),
+        """Whether :math:`W` has rank N (the eigenvalues of :math:`W^\\top W` above :math:`N\\epsilon\\lambda_\\max`),
         computed once per instance in float64."""
         if self._injective is None:
-            w = self._weights().detach().to(torch.float64)
-            m, n = w.shape
+            m, n = self.n_responses, self.n_cones
             if m < n:
                 self._injective = False
             else:
-                ev = torch.linalg.eigvalsh(w.T @ w)
+                w = self._weights().detach().to(torch.float64)
+                ev = torch.linalg.eigvalsh(self._gram(w))
                 self._injective = bool(ev[0] > n * torch.finfo(torch.float64).eps * ev[-1].clamp(min=0))
         return self._injective
 
     def response_mean(self, mu):
         return mu @ self._weights().to(mu).T
 
-    def _whiten(self, mu_a, mu_b):
-        """``(A (B, M, N), z (B, N), Δr (B, M), W)``."""
-        w = self._weights().to(mu_a)
-        mbar = (mu_a + mu_b) / 2
-        diff = mu_b - mu_a
-        pos = mbar > 0
-        root = torch.sqrt(mbar.clamp(min=torch.finfo(mbar.dtype).tiny))
-        z = torch.where(pos, diff / root, torch.zeros_like(diff))
-        a = w[None] * torch.where(pos, root, torch.zeros_like(root))[:, None, :]
-        return a, z, diff @ w.T, w
-
     def _solve_template(self, mu_a, mu_b, need_template: bool = True):
-        """``(d'² (B,), t (B, M) or None)`` with :math:`t = \\bar\\Sigma^{+}\\Delta r`."""
-        if not self.poisson:
-            w = self._weights().to(mu_a)
-            dr = (mu_b - mu_a) @ w.T
-            s2 = self.sigma**2
-            return (dr * dr).sum(1) / s2, dr / s2
-        a, z, dr, _ = self._whiten(mu_a, mu_b)
-        m, n = a.shape[-2:]
+        """``(d'² (B,), t (B, M) or None)`` with :math:`t = \\bar\\Sigma^{+}\\Delta r` (class docstring), rows in
+        chunks of at most 2**25 covariance elements."""
+        w = self._weights().to(mu_a)
+        diff = mu_b - mu_a
+        dr = diff @ w.T
         s2 = self.sigma**2
-        if s2 > 0:
-            if m <= n:
-                cov = a @ a.transpose(-1, -2) + s2 * torch.eye(m, dtype=a.dtype, device=a.device)
-                t = torch.cholesky_solve(dr[..., None], torch.linalg.cholesky(cov))[..., 0]
-            else:
-                gram = a.transpose(-1, -2) @ a
-                g = gram + s2 * torch.eye(n, dtype=a.dtype, device=a.device)
-                u = torch.cholesky_solve(z[..., None], torch.linalg.cholesky(g))[..., 0]  # (A^T A + s² I)^-1 z
-                t = (a @ u[..., None])[..., 0]  # push-through: (A A^T + s² I)^-1 A z = A (A^T A + s² I)^-1 z
-            return (dr * t).sum(1), t
-        if self.injective():
-            # A^T (A A^T)^+ A = I: d'² = |z|², the cones'; t = A (A^T A)^+ z (A^T A is singular only where a cone's
-            # mean is 0, and such a cone's z is 0: its column is left out through the pseudo-inverse below)
-            d2 = (z * z).sum(1)
-            return d2, (self._pinv_apply(a.transpose(-1, -2) @ a, z, left=a) if need_template else None)
-        gram = a @ a.transpose(-1, -2) if m <= n else a.transpose(-1, -2) @ a
-        if m <= n:
-            t = self._pinv_apply(gram, dr)
-            return (dr * t).sum(1), t
-        t = self._pinv_apply(gram, z, left=a)
-        return (dr * t).sum(1), t
+        if not self.poisson:
+            return (dr * dr).sum(1) / s2, dr / s2
+        mbar = (mu_a + mu_b) / 2
+        pos = mbar > 0
+        root = torch.where(pos, torch.sqrt(mbar.clamp(min=torch.finfo(mbar.dtype).tiny)), torch.zeros_like(mbar))
+        z = torch.where(pos, diff / torch.where(pos, root, torch.ones_like(root)), torch.zeros_like(diff))
+        m, n = w.shape
+        injective = s2 == 0 and self.injective()
+        if injective and not need_template:
+            # A^T (A A^T)^+ A = I (W injective, A = W diag(root)): d'² = |z|², the cones' Gaussian-limit d'²
+            return (z * z).sum(1), None
+        m_side = m <= n and not injective
+        gram_w = None if m_side else self._gram(w)
+        k = m if m_side else n
+        rows = max(1, 2**25 // (k * k))
+        d2s, ts = [], []
+        for i in range(0, mu_a.shape[0], rows):
+            sl = slice(i, i + rows)
+            if m_side:  # Σ = W diag(μ̄) W^T + σ² I  (M × M)
+                cov = (w[None] * mbar[sl, None, :]) @ w.T
+            else:  # A^T A = diag(root) W^T W diag(root)  (N × N)
+                cov = root[sl, :, None] * gram_w[None] * root[sl, None, :]
+            if s2 > 0:
+                eye = torch.eye(k, dtype=cov.dtype, device=cov.device)
+                chol = torch.linalg.cholesky(cov + s2 * eye)
+                if m_side:
+                    t = torch.cholesky_solve(dr[sl, :, None], chol)[..., 0]
+                else:  # push-through: (A A^T + σ² I)^-1 A z = A (A^T A + σ² I)^-1 z
+                    u = torch.cholesky_solve(z[sl, :, None], chol)[..., 0]
+                    t = (root[sl] * u) @ w.T
+            elif m_side:
+                t = self._pinv_apply(cov, dr[sl])
+            else:  # t = A (A^T A)^+ z; injective: (A^T A)^+ is singular only at cones whose mean is 0 (z = 0 there)
+                t = (root[sl] * self._pinv_apply(cov, z[sl])) @ w.T
+            ts.append(t)
+            d2s.append((dr[sl] * t).sum(1))
+        d2 = (z * z).sum(1) if injective else torch.cat(d2s)
+        return d2, torch.cat(ts)
 
     @staticmethod
-    def _pinv_apply(gram, v, left=None):
-        """``gram⁺ v`` (then ``left @`` it) by the eigendecomposition, eigenvalues below max(dim) eps λmax dropped."""
+    def _pinv_apply(gram, v):
+        """``gram⁺ v`` by the eigendecomposition, eigenvalues below max(dim) eps λmax dropped."""
         ev, vec = torch.linalg.eigh(gram)
         tol = gram.shape[-1] * torch.finfo(gram.dtype).eps * ev[..., -1:].clamp(min=0)
         inv = torch.where(ev > tol, 1.0 / torch.where(ev > tol, ev, torch.ones_like(ev)), torch.zeros_like(ev))
-        out = (vec @ (inv[..., None] * (vec.transpose(-1, -2) @ v[..., None])))[..., 0]
-        return out if left is None else (left @ out[..., None])[..., 0]
+        return (vec @ (inv[..., None] * (vec.transpose(-1, -2) @ v[..., None])))[..., 0]
 
     def dprime(self, mu_a, mu_b, *, form: str = "gaussian-limit") -> torch.Tensor:
         _checks.check_choice(form, "form", ("gaussian-limit",))
