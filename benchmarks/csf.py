@@ -1,4 +1,4 @@
-"""A foveal contrast sensitivity function from the cone excitations and from the photocurrents, timed (issue #29).
+"""A foveal contrast sensitivity function from the cone excitations, the photocurrents and the mRGCs, timed (#29).
 
 Workload: ISETBioCSFGenerator's ``t_spatialCSF`` defaults where retinatorch has them: a 0.5°×0.5° foveal field of
 128×128 pixels, natural display, 40 cd/m² mean luminance, standard human 3 mm pupil (Thibos mean), 31
@@ -11,7 +11,8 @@ criterion d′ = 1 (76% correct) and ISETBioCSFGenerator's 81.606% correct (d′
 * photocurrents (linearised at the background, 0.1 s flash, 0.4 s window at 1 ms), Gaussian photon noise at the
   background plus the transduction noise (Angueyra & Rieke 2013): ``rt.csf(PhotocurrentResponses(fe, grey), f)``;
   also without the transduction noise (equal to the excitations' up to the background-variance approximation);
-* the midget RGCs (issue #28, ``FrontEnd.human(..., rgc="midget")``: ON and OFF, linear centre minus surround),
+* the midget RGCs (issue #28, ``FrontEnd.human(..., rgc="midget")``: ON and OFF, linear centre minus surround), on
+  a smaller field (0.25°, 64 pixels; alone with ``--mrgc-small``) with the cones' row there for comparison,
   the cones' Poisson noise carried through the layer (``MidgetRGCResponses``, ``LinearPoissonNoise``): without
   added noise (``rt.csf(fe_rgc, f)``: the fovea's map is injective, so this equals the excitations' CSF, the
   data-processing equality), and with additive Gaussian noise of the median background cone's photon-noise
@@ -60,22 +61,6 @@ def main():
     c_pc0, t_pc0 = timed(lambda: rt.csf(pc0, FREQUENCIES_CPD))
     rows["photocurrents, photon noise only"] = (c_pc0, t_pc0)
 
-    fe_rgc, t_rgc_build = timed(
-        lambda: rt.FrontEnd.human(
-            image_size=128, field_of_view_deg=0.5, mean_luminance_cd_m2=40.0, integration_time_s=0.1, rgc="midget"
-        )
-    )
-    print(
-        f"front end with midget RGCs: {fe_rgc.rgc.n_cells} cells over {fe_rgc.sampler.n_cones} cones, built in "
-        f"{t_rgc_build:.2f} s"
-    )
-    c_rgc, t_rgc = timed(lambda: rt.csf(fe_rgc, FREQUENCIES_CPD))
-    rows["mRGCs, cone Poisson through the layer"] = (c_rgc, t_rgc)
-    sigma = float(fe_rgc.mean_excitations(grey)[0].median().sqrt())
-    rgc_noisy = rt.MidgetRGCResponses(fe_rgc, noise_sd=sigma)
-    c_rgc_n, t_rgc_n = timed(lambda: rt.csf(rgc_noisy, FREQUENCIES_CPD))
-    rows[f"mRGCs, cone Poisson through the layer + Gaussian sigma {sigma:.1f} R*"] = (c_rgc_n, t_rgc_n)
-
     print()
     print("Task: 2AFC grating detection, signal known exactly; observer: ideal (Gaussian-limit d'); sensitivity =")
     print("1 / Michelson contrast at threshold. Criterion d' = 1 unless stated.")
@@ -92,11 +77,6 @@ def main():
         + f" (spread {float(ratio.max() / ratio.min()):.3f}x across frequency)"
     )
 
-    r_rgc = c_rgc.sensitivity / c_exc.sensitivity
-    r_rgc_n = c_rgc_n.sensitivity / c_exc.sensitivity
-    print("mRGCs / excitations, no added noise: " + ", ".join(f"{float(r):.6f}" for r in r_rgc))
-    print(f"mRGCs / excitations, sigma {sigma:.1f} R*: " + ", ".join(f"{float(r):.3f}" for r in r_rgc_n))
-
     # the observers at the excitations' threshold at 8 c/deg (2AFC Monte Carlo, Poisson counts, 1000 test trials)
     i = FREQUENCIES_CPD.index(8.0)
     a, b = grey, ps.grating(fe, 8.0, c_exc.threshold_contrast[i])
@@ -110,7 +90,40 @@ def main():
             )
         )
         print(f"| {r.observer} | {r.percent_correct:.1f}% ± {r.standard_error:.1f} | {t:.2f} s |")
+    print()
+    main_mrgc_small()
+
+
+def main_mrgc_small():
+    """The cone and mRGC rows on a 0.25° foveal field of 64 pixels (alone: ``--mrgc-small``): at the full 0.5° field
+    (5038 cells over 2598 cones, one 2598² Cholesky and its backward per frequency and Newton step with noise) the
+    mRGC rows did not finish within 7 minutes on a 2-core CPU."""
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
+    print("mRGC rows, on a 0.25 deg foveal field of 64 pixels (otherwise as above)")
+    kw = dict(image_size=64, field_of_view_deg=0.25, mean_luminance_cd_m2=40.0, integration_time_s=0.1)
+    fe, t_fe = timed(lambda: rt.FrontEnd.human(**kw, rgc="midget"))
+    plain = rt.FrontEnd(fe.display, fe.optics, fe.sampler, qe_error_budget_sd=fe.qe_error_budget_sd)  # same cones
+    print(f"front end: {fe.rgc.n_cells} midget RGCs over {fe.sampler.n_cones} cones, built in {t_fe:.2f} s")
+    grey = ps.grating(fe, 0.0, 0.0)
+    sigma = float(fe.mean_excitations(grey)[0].median().sqrt())
+    rows = {}
+    rows["cone excitations, Poisson"] = timed(lambda: rt.csf(plain, FREQUENCIES_CPD))
+    rows["mRGCs, cone Poisson through the layer"] = timed(lambda: rt.csf(fe, FREQUENCIES_CPD))
+    noisy = rt.MidgetRGCResponses(fe, noise_sd=sigma)
+    rows[f"mRGCs, cone Poisson through the layer + Gaussian sigma {sigma:.1f} R*"] = timed(
+        lambda: rt.csf(noisy, FREQUENCIES_CPD)
+    )
+    print()
+    print("| responses, noise | " + " | ".join(f"{f:g}" for f in FREQUENCIES_CPD) + " | s |")
+    print("|---|" + "---|" * len(FREQUENCIES_CPD) + "---|")
+    for name, (c, t) in rows.items():
+        print(f"| {name} | " + " | ".join(f"{float(s):.1f}" for s in c.sensitivity) + f" | {t:.2f} |")
+    base = rows["cone excitations, Poisson"][0].sensitivity
+    for name, (c, _) in list(rows.items())[1:]:
+        print(f"{name} / excitations: " + ", ".join(f"{float(r):.6f}" for r in c.sensitivity / base))
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    main_mrgc_small() if "--mrgc-small" in sys.argv[1:] else main()

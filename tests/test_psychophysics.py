@@ -389,7 +389,7 @@ def rgc_periphery():
 
 def cones_only(fe):
     """The same display, optics and cones without the layer (the constructor's public arguments)."""
-    return rt.FrontEnd(fe.display, fe.optics, fe.sampler)
+    return rt.FrontEnd(fe.display, fe.optics, fe.sampler, fe.photocurrent, qe_error_budget_sd=fe.qe_error_budget_sd)
 
 
 def layer_matrix(fe):

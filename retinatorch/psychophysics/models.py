@@ -261,7 +261,7 @@ class MidgetRGCResponses:
         >>> fe = rt.FrontEnd.human(image_size=16, field_of_view_deg=0.25, wavelengths_nm=wl, rgc="midget",
         ...                        eccentricity_varying=False)
         >>> grey = torch.full((1, 3, 16, 16), 0.5, dtype=torch.float64)
-        >>> plain = rt.FrontEnd(fe.display, fe.optics, fe.sampler)  # the same cones, no layer
+        >>> plain = rt.FrontEnd(fe.display, fe.optics, fe.sampler, qe_error_budget_sd=fe.qe_error_budget_sd)  # no layer
         >>> d_rgc, d_cones = rt.dprime(fe, grey, grey * 1.01), rt.dprime(plain, grey, grey * 1.01)
         >>> bool(torch.allclose(d_rgc, d_cones, rtol=1e-9))  # the fovea's ON + OFF map is injective
         True
