@@ -45,7 +45,8 @@ class TestSpectralIsALeaf:
 
     def test_source_imports_only_torch_checks_constants(self):
         # Every import statement in spectral.py, at any depth: only torch, _checks and constants, plus
-        # the lazy forwarding of the moved names to colorimetry inside the module ``__getattr__``.
+        # the lazy, deprecated forwarding of the moved names to colorimetry (and its warning) inside the module
+        # ``__getattr__``.
         tree = ast.parse((PKG_DIR / "spectral.py").read_text())
         enclosing = {}
         for fn in (n for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))):
@@ -65,7 +66,7 @@ class TestSpectralIsALeaf:
                 ok = (
                     m.split(".")[0] in {"__future__", "torch"}
                     or m in {"._checks", ".constants"}
-                    or (where == "__getattr__" and m == ".colorimetry")
+                    or (where == "__getattr__" and m in (".colorimetry", "warnings"))
                 )
                 if not ok:
                     found.append((where, m))
@@ -88,11 +89,16 @@ class TestBackwardCompatibility:
 
     @pytest.mark.parametrize("name", NAMES)
     def test_old_names_are_the_colorimetry_functions(self, name):
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")  # no warning on the old import path
+        # deprecated since issue #26 §5 (the forward is the one edge of an import circle; removed in 0.3): the old
+        # import path still gives the colorimetry function, with a DeprecationWarning naming the new place, and dir()
+        # no longer lists the name
+        with pytest.warns(DeprecationWarning, match=rf"spectral\.{name} is deprecated.*retinatorch\.colorimetry"):
             exec(f"from retinatorch.spectral import {name} as f", ns := {})
         assert ns["f"] is getattr(C, name) is getattr(retinatorch, name)
-        assert name in dir(S)
+        assert name not in dir(S)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # the new places do not warn
+            assert getattr(C, name) is getattr(retinatorch, name)
 
     def test_unknown_attribute(self):
         with pytest.raises(AttributeError, match="no attribute 'nonexistent'"):
