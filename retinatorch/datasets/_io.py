@@ -78,3 +78,25 @@ def load_npz(relative_path: str) -> dict:
     path = data_dir() / relative_path
     with np.load(path, allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
+
+
+def open_saved_npz(path, writer: str):
+    """Open an archive a layer's ``save`` wrote, from its path with or without the ``.npz`` suffix.
+
+    Args:
+        path: the file, as given to ``save`` (with or without ``.npz``).
+        writer: the method that writes such files, named in the error (e.g. ``"ConeMosaic.save"``).
+
+    Returns:
+        ``(path, archive)``: the resolved path and the open ``np.load`` archive (no pickles), to use as a context.
+
+    Raises:
+        ValueError: the file is missing or is not an ``.npz`` archive, naming it and ``writer``.
+    """
+    path = Path(path)
+    if not path.exists() and not str(path).endswith(".npz") and Path(str(path) + ".npz").exists():
+        path = Path(str(path) + ".npz")
+    try:
+        return path, np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path} is not a mosaic written by {writer} ({type(e).__name__}: {e})") from None

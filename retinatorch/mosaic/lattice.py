@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from .. import _checks, diskcache
+from ..datasets._io import open_saved_npz
 from ..grid import pixel_centers_deg
 from ..memory import check_memory
 from .density import cone_density_per_deg2, hex_spacing, mm_per_deg
@@ -387,13 +388,7 @@ class ConeMosaic:
     @classmethod
     def load(cls, path) -> ConeMosaic:
         """Read a mosaic written by :meth:`save`, from its path with or without the ``.npz`` suffix."""
-        path = Path(path)
-        if not path.exists() and not str(path).endswith(".npz") and Path(str(path) + ".npz").exists():
-            path = Path(str(path) + ".npz")
-        try:
-            archive = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as e:
-            raise ValueError(f"{path} is not a mosaic written by ConeMosaic.save ({type(e).__name__}: {e})") from None
+        path, archive = open_saved_npz(path, "ConeMosaic.save")
         with archive as z:
             missing = [k for k in ("positions_deg", "cone_types", "aperture_diameter_um") if k not in z.files]
             if missing:

@@ -59,7 +59,7 @@ import numpy as np
 import torch
 
 from .. import _checks
-from ..datasets._io import read_table
+from ..datasets._io import open_saved_npz, read_table
 from ..memory import check_memory
 from ..mosaic import ConeMosaic, cone_density_per_deg2
 from .density import watson_constants, watson_mrgc_density_at
@@ -485,15 +485,7 @@ class MidgetRGCMosaic:
     @classmethod
     def load(cls, path) -> MidgetRGCMosaic:
         """Read a mosaic written by :meth:`save`, from its path with or without the ``.npz`` suffix."""
-        path = Path(path)
-        if not path.exists() and not str(path).endswith(".npz") and Path(str(path) + ".npz").exists():
-            path = Path(str(path) + ".npz")
-        try:
-            archive = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as e:
-            raise ValueError(
-                f"{path} is not a mosaic written by MidgetRGCMosaic.save ({type(e).__name__}: {e})"
-            ) from None
+        path, archive = open_saved_npz(path, "MidgetRGCMosaic.save")
         with archive as z:
             missing = [k for k in (*cls._DENSE, "meta_json") if k not in z.files]
             if missing:
