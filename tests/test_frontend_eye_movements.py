@@ -129,8 +129,8 @@ def test_bad_input_is_clear(fe):
     rgb = _rgb(2)
     with pytest.raises(ValueError, match=r"eye_positions_deg must have shape \(2, 2\)"):
         fe(rgb, eye_positions_deg=torch.zeros(2, 3))
-    with pytest.raises(ValueError, match="off the 48x48 image"):
-        fe(rgb, eye_positions_deg=torch.tensor([[0.5, 0.0], [0.0, 0.0]]))
+    with pytest.raises(ValueError, match="off the 48x48 image"):  # beyond the image and its 0.5 deg room
+        fe(rgb, eye_positions_deg=torch.tensor([[1.0, 0.0], [0.0, 0.0]]))
     with pytest.raises(ValueError, match="eye_positions_deg must be finite"):
         fe(rgb, eye_positions_deg=torch.tensor([[float("nan"), 0.0], [0.0, 0.0]]))
 
