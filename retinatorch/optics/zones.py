@@ -131,6 +131,22 @@ def zone_grid_deg(
     return torch.as_tensor(xy[order])
 
 
+def _checked_points(positions_deg, zone_centers_deg, *, require: str) -> tuple:
+    """``(positions, centres)`` checked as ``(n, 2)`` finite tensors, the one named by ``require`` non-empty."""
+    p = _checks.check_tensor(positions_deg, "positions_deg")
+    z = _checks.check_tensor(zone_centers_deg, "zone_centers_deg")
+    for t, name in ((p, "positions_deg"), (z, "zone_centers_deg")):
+        if t.ndim != 2 or t.shape[1] != 2:
+            raise ValueError(f"{name} must have shape (n, 2), got {tuple(t.shape)}")
+    if require == "zone_centers_deg" and z.shape[0] == 0:
+        raise ValueError("zone_centers_deg holds no zone")
+    if require == "positions_deg" and p.shape[0] == 0:
+        raise ValueError("positions_deg holds no receptor: there is nothing for the zones to reach")
+    _checks.check_finite(z, "zone_centers_deg")
+    _checks.check_finite(p, "positions_deg")
+    return p, z
+
+
 def merging_weights(
     positions_deg: torch.Tensor,
     zone_centers_deg: torch.Tensor,
@@ -162,15 +178,8 @@ def merging_weights(
             f"minimum distance; a raised-cosine zone would reach no receptor), got {s}"
         )
     weighting = _checks.check_choice(weighting, "weighting", WEIGHTINGS)
-    p = _checks.check_tensor(positions_deg, "positions_deg")
-    z = _checks.check_tensor(zone_centers_deg, "zone_centers_deg")
-    for t, name in ((p, "positions_deg"), (z, "zone_centers_deg")):
-        if t.ndim != 2 or t.shape[1] != 2:
-            raise ValueError(f"{name} must have shape (n, 2), got {tuple(t.shape)}")
-    if z.shape[0] == 0:
-        raise ValueError("zone_centers_deg holds no zone")
-    _checks.check_finite(z, "zone_centers_deg")  # (a NaN centre would spread through every receptor's normalisation)
-    _checks.check_finite(p, "positions_deg")
+    # (a NaN centre would spread through every receptor's normalisation)
+    p, z = _checked_points(positions_deg, zone_centers_deg, require="zone_centers_deg")
     dtype = p.dtype if p.is_floating_point() else torch.float64
     p, z = p.to(dtype), z.to(dtype=dtype, device=p.device)
     # each distance on its own (not cdist's |x|² + |y|² − 2x·y matrix form, whose rounding depends on the other
@@ -264,15 +273,7 @@ def zones_reaching(
     from scipy.spatial import cKDTree
 
     reach = zone_reach_deg(zone_spacing_deg, weighting=weighting, defaults=defaults)
-    p = _checks.check_tensor(positions_deg, "positions_deg")
-    z = _checks.check_tensor(zone_centers_deg, "zone_centers_deg")
-    for t, name in ((p, "positions_deg"), (z, "zone_centers_deg")):
-        if t.ndim != 2 or t.shape[1] != 2:
-            raise ValueError(f"{name} must have shape (n, 2), got {tuple(t.shape)}")
-    if p.shape[0] == 0:
-        raise ValueError("positions_deg holds no receptor: there is nothing for the zones to reach")
-    _checks.check_finite(p, "positions_deg")
-    _checks.check_finite(z, "zone_centers_deg")
+    p, z = _checked_points(positions_deg, zone_centers_deg, require="positions_deg")
     tree = cKDTree(p.detach().to("cpu", torch.float64).numpy())
     nearest, _ = tree.query(z.detach().to("cpu", torch.float64).numpy(), k=1)
     return torch.as_tensor(nearest < reach + defaults.reach_margin_deg, device=z.device)
