@@ -425,7 +425,7 @@ class FrontEnd(DerivedStateMixin, nn.Module):
             else _checks.check_nonnegative_scalar(qe_error_budget_sd, "qe_error_budget_sd")
         )
         #: how far beyond each side of the image the retinal image extends for eye movements, degrees, or None for
-        #: :attr:`FrontEndDefaults.eye_room_fraction` of the image's size (:meth:`eye_room_px`)
+        #: the defaults' fraction of the image's size and floor in degrees (:meth:`eye_room_px`)
         self.eye_room_deg = (
             None if eye_room_deg is None else _checks.check_nonnegative_scalar(eye_room_deg, "eye_room_deg")
         )
@@ -1226,19 +1226,18 @@ class FrontEnd(DerivedStateMixin, nn.Module):
         r"""Noise-free excitations ``(B, N)`` of images ``(B, P, H, W)`` on the low-rank path.
 
         ``eye_positions_deg`` ``(B, 2)`` (x, y) degrees moves the retinal image across the cones: a cone at
-        :math:`\mathbf p` sees the retinal image at :math:`\mathbf p + \mathbf e`, as the sampler's eye-movement
-        path (:meth:`~retinatorch.mosaic.ConeMosaicSampling.mean_excitations`). Cones may move off the image into
-        its padding, as ISETBio pads the optical image: up to :meth:`eye_room_px` beyond each side (by default 1/8 of
-        the image), where the scene is the image's mean (the optics' ``padding="mean"``) or black (``"zero"``).
-        The shift is a multiplier on the P image spectra (:func:`~retinatorch.optics.shift.shift_phase`), one complex
-        multiply per frame and primary, with gradients to the positions. ``eye_interpolation="band-limited"``, the
-        shift theorem, is exact where the pixel grid resolves the retinal image (a pixel no wider than
-        :math:`\lambda_{min}/2p`, the Nyquist limit of the pupil's cut-off: 0.23 arcmin for a 3 mm pupil at 400 nm)
-        and rings at the sharp edges of an aliased one;
-        ``"linear"``, the exact Fourier form of linear interpolation, never overshoots but adds a second
-        interpolation to the sampling's own (3% off the sampler's bilinear path at 0.25 arcmin, where the
-        band-limited shift is within 0.25%); ``"auto"`` (default) picks band-limited where the grid resolves the
-        image and linear elsewhere (:meth:`eye_interpolation_for`).
+        :math:`\mathbf p` sees the retinal image at :math:`\mathbf p + \mathbf e`, as the sampler's eye-movement path
+        (:meth:`~retinatorch.mosaic.ConeMosaicSampling.mean_excitations`). Cones may move off the image into its
+        padding, as ISETBio pads the optical image: up to :meth:`eye_room_px` beyond each side (by default 1/8 of the
+        image, at least 0.5°), where the scene is the image's mean (the optics' ``padding="mean"``) or black
+        (``"zero"``). The shift is a multiplier on the P image spectra (:func:`~retinatorch.optics.shift.shift_phase`),
+        one complex multiply per frame and primary, with gradients to the positions.
+        ``eye_interpolation="band-limited"``, the shift theorem, is exact where the pixel grid resolves the retinal
+        image (a pixel no wider than :math:`\lambda_{min}/2p`, the Nyquist limit of the pupil's cut-off: 0.23 arcmin for
+        a 3 mm pupil at 400 nm) and rings at the sharp edges of an aliased one; ``"linear"``, the exact Fourier form of
+        linear interpolation, never overshoots but adds a second interpolation to the sampling's own (3% off the
+        sampler's bilinear path at 0.25 arcmin, where the band-limited shift is within 0.25%); ``"auto"`` (default)
+        picks band-limited where the grid resolves the image and linear elsewhere (:meth:`eye_interpolation_for`).
 
         With field optics (:class:`~retinatorch.optics.FieldOptics`) each cone's excitation is ISETBio's
         ``computeForOIensemble`` mix :math:`E_n = \sum_k w_{kn} E_n^{(k)}` of its excitations under each zone's
